@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
 from labctl.cli import main
@@ -313,13 +313,18 @@ def _edit_with_h5py(path: Path, rng: random.Random) -> None:
             f["events"].attrs["n_committed"] = np.int64(10**6)
 
 
-def show_worker(source: str, work_dir: str, examples: int) -> None:
-    """Hypothesis-driven: damage ``source`` and give it to ``labctl show``; one JSON line
-    per case on stdout (written before the case runs, so a crash names it)."""
+def show_worker(source: str, work_dir: str, examples: int, run_seed: str) -> None:
+    """Hypothesis-driven from ``run_seed``: damage ``source`` and give it to ``labctl show``;
+    one JSON line per case on stdout (written before the case runs, so a crash names it)."""
     src, work = Path(source), Path(work_dir)
 
+    @seed(run_seed)
     @settings(
-        max_examples=examples, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+        max_examples=examples,
+        deadline=None,
+        database=None,
+        derandomize=False,
+        suppress_health_check=list(HealthCheck),
     )
     @given(
         how=st.sampled_from(["truncate", "overwrite", "flip", "zero", "garbage", "h5edit"]),
@@ -348,20 +353,25 @@ def run_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_damaged_run_files_give_one_clear_line(run_file: Path, tmp_path: Path) -> None:
+def test_damaged_run_files_give_one_clear_line(
+    run_file: Path, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    # The worker's examples follow the session's hypothesis seed (fresh and printed under CI),
+    # else a fresh one that a failure names.
+    run_seed = str(request.config.getoption("hypothesis_seed", None) or random.randrange(2**32))
     work = tmp_path / "work"
     work.mkdir()
     proc = subprocess.run(
-        [sys.executable, __file__, "show-worker", str(run_file), str(work), "300"],
+        [sys.executable, __file__, "show-worker", str(run_file), str(work), "300", run_seed],
         capture_output=True,
         text=True,
         timeout=110,
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
     records = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert proc.returncode == 0, (proc.stderr[-3000:], records[-2:])
+    assert proc.returncode == 0, (run_seed, proc.stderr[-3000:], records[-2:])
     cases = [(records[i], records[i + 1]) for i in range(0, len(records) - 1, 2)]
-    assert len(cases) >= 200
+    assert len(cases) >= 200, run_seed
     failures = 0
     for case, result in cases:
         err_lines = result["err"].strip().splitlines()
@@ -373,7 +383,7 @@ def test_damaged_run_files_give_one_clear_line(run_file: Path, tmp_path: Path) -
         assert result["code"] == 1, (case, result)
         assert len(err_lines) == 1 and "Traceback" not in result["err"], (case, result)
         assert err_lines[0].startswith("labctl show: ") and "damaged-" in err_lines[0], case
-    assert failures >= len(cases) // 4  # most damage is seen
+    assert failures >= len(cases) // 4, run_seed  # most damage is seen
 
 
 def test_missing_empty_and_non_run_files_give_one_clear_line(tmp_path: Path) -> None:
@@ -411,4 +421,4 @@ def test_a_key_with_a_line_break_stays_on_one_line(tmp_path: Path) -> None:
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["show-worker"]:
-    show_worker(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+    show_worker(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])
