@@ -38,10 +38,23 @@ def test_virtual_clock_is_thread_safe() -> None:
 
 
 def test_scaled_clock_runs_faster() -> None:
-    c = ScaledClock(100.0)
-    t0 = c.now_s()
-    c.sleep_s(2.0)  # 20 ms real
-    assert c.now_s() - t0 == pytest.approx(2.0, abs=1.0)
+    factor = 100.0
+    c = ScaledClock(factor)
+    real0 = time.monotonic()
+    virtual0 = c.now_s()
+    c.sleep_s(20.0)  # 0.2 s of real time
+    virtual1 = c.now_s()
+    real1 = time.monotonic()
+    real_s, virtual_s = real1 - real0, virtual1 - virtual0
+    # The sleep lasts its duration divided by the factor: at least 0.2 s real, and far from
+    # the 20 s a clock that ignored its factor would sleep (10x margin for a loaded machine).
+    assert 0.2 - 1e-3 <= real_s < 2.0, real_s
+    assert virtual_s >= 20.0 - 1e-6, virtual_s
+    # Virtual time runs `factor` times faster than real time, measured independently. The
+    # virtual readings lie inside the real ones, so the ratio is at most the factor; a late
+    # wake-up stretches both alike, so only the read gaps (µs) pull it below.
+    ratio = virtual_s / real_s
+    assert 0.5 * factor <= ratio <= factor * (1 + 1e-6), ratio
     with pytest.raises(ValueError):
         ScaledClock(0)
 
