@@ -462,7 +462,7 @@ def test_journal_is_a_second_record_and_skips_a_torn_line(tmp_path: Path) -> Non
         max_size=6,
     )
 )
-def test_journal_lines_round_trip_and_catch_any_changed_byte(fields: dict[str, Any]) -> None:
+def test_journal_lines_round_trip_and_reject_any_changed_byte(fields: dict[str, Any]) -> None:
     line = encode_line(fields)
     decoded = decode_line(line)
     assert decoded is not None
@@ -473,11 +473,13 @@ def test_journal_lines_round_trip_and_catch_any_changed_byte(fields: dict[str, A
             assert decoded[key] == [v if np.isfinite(v) else None for v in value]
         else:
             assert decoded[key] == value
-    body_end = line.rindex(b',"crc":')
-    for pos in range(0, body_end, max(1, body_end // 7)):
-        changed = bytearray(line)
-        changed[pos] ^= 0x01
-        assert decode_line(bytes(changed)) != decoded
+    # A damaged line is rejected (decode_line gives None), whatever byte is hit and however:
+    # every position of the line (body, CRC and end), each with several bit flips.
+    for pos in range(len(line)):
+        for flip in (0x01, 0x20, 0x80, 0xFF):
+            changed = bytearray(line)
+            changed[pos] ^= flip
+            assert decode_line(bytes(changed)) is None, (pos, flip, bytes(changed))
 
 
 def test_disk_estimate_bounds_the_real_size(tmp_path: Path) -> None:
