@@ -67,7 +67,7 @@ from simulators.vcamera import (
 )
 
 VCAM_REASON = vcamera_unavailable_reason()
-needs_vcam = pytest.mark.skipif(VCAM_REASON is not None, reason=VCAM_REASON or "")
+needs_vcam = pytest.mark.environment(VCAM_REASON)  # skipped without it (failed in CI)
 
 VCAM_SHUTTER_CHOICES = [
     "1.0000s",

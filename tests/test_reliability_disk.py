@@ -6,7 +6,8 @@ disk reserve), each give exit 1 and one line before anything is touched (no step
 no run file appears). During the run: a small tmpfs that held the plan is filled up behind
 the run's back; the run stops cleanly (status ``"failed"`` with the reason, every
 acknowledged frame kept, the stage halted as the emulated C-867's log shows, exit 1, one
-line). The tmpfs cases need root (to mount) and are skipped otherwise.
+line). The tmpfs cases need root (to mount) and are skipped otherwise (failed under
+``LABCTL_REQUIRE_ALL_TESTS``, as in CI).
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -52,22 +54,35 @@ def assert_refused_before_start(res: subprocess.CompletedProcess[str], text: str
     assert "connect:" not in res.stdout and "[1]" not in res.stdout  # nothing started
 
 
-@contextlib.contextmanager
-def tmpfs(where: Path, size: str, *options: str) -> Iterator[Path]:
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    where.mkdir()
-    mount = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", ",".join([f"size={size}", *options]), "tmpfs", str(where)],
-        capture_output=True,
-        text=True,
-    )
-    if mount.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {mount.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=True)
+@pytest.fixture
+def tmpfs(
+    environment_unavailable: Callable[[str], NoReturn],
+) -> Callable[..., contextlib.AbstractContextManager[Path]]:
+    """``tmpfs(where, size, *options)``: a tmpfs mounted at ``where`` for a ``with`` block.
+
+    Mounting needs root: elsewhere the test is skipped (a failure under
+    ``LABCTL_REQUIRE_ALL_TESTS``, see conftest).
+    """
+
+    @contextlib.contextmanager
+    def mount_tmpfs(where: Path, size: str, *options: str) -> Iterator[Path]:
+        if os.geteuid() != 0:
+            environment_unavailable("mounting a tmpfs needs root")
+        where.mkdir()
+        how = ",".join([f"size={size}", *options])
+        mount = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", how, "tmpfs", str(where)],
+            capture_output=True,
+            text=True,
+        )
+        if mount.returncode != 0:
+            environment_unavailable(f"cannot mount a tmpfs: {mount.stderr.strip()}")
+        try:
+            yield where
+        finally:
+            subprocess.run(["umount", "-l", str(where)], check=True)
+
+    return mount_tmpfs
 
 
 @pytest.mark.parametrize("kind", ["a file", "under a file"])
@@ -80,13 +95,17 @@ def test_output_that_is_not_a_folder_is_refused_before_the_run(tmp_path: Path, k
     assert blocker.read_text() == "not a folder"
 
 
-def test_read_only_output_is_refused_before_the_run(tmp_path: Path) -> None:
+def test_read_only_output_is_refused_before_the_run(
+    tmp_path: Path, tmpfs: Callable[..., contextlib.AbstractContextManager[Path]]
+) -> None:
     with tmpfs(tmp_path / "ro", "4m", "ro") as out:
         res = labctl_run(out, "--lab", "sim-c867", *QUICK)
         assert_refused_before_start(res, "cannot write run files there (Read-only file system)")
 
 
-def test_output_too_small_for_the_plan_is_refused_before_the_run(tmp_path: Path) -> None:
+def test_output_too_small_for_the_plan_is_refused_before_the_run(
+    tmp_path: Path, tmpfs: Callable[..., contextlib.AbstractContextManager[Path]]
+) -> None:
     lab = load_lab("sim-c867").lab
     p = load_protocol(PROTOCOL).protocol
     frame_bytes = frame_bytes_estimate(p.camera.image_quality, True, lab.sim.render_scale)
@@ -117,7 +136,9 @@ def fill(folder: Path) -> int:
     return written
 
 
-def test_disk_filling_during_the_record_stops_the_run_cleanly(tmp_path: Path) -> None:
+def test_disk_filling_during_the_record_stops_the_run_cleanly(
+    tmp_path: Path, tmpfs: Callable[..., contextlib.AbstractContextManager[Path]]
+) -> None:
     with tmpfs(tmp_path / "disk", "64m") as out:
         command = [sys.executable, "-m", "labctl", "run", PROTOCOL, "--lab", "sim-c867"]
         command += ["--time-scale", "50", "--out", str(out), *QUICK]

@@ -10,10 +10,10 @@ import signal
 import subprocess
 import sys
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import h5py
 import numpy as np
@@ -550,17 +550,20 @@ def test_disk_full_reported_by_the_os_leaves_a_consistent_failed_file(
 
 
 @pytest.fixture
-def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
-    """A 6 MiB tmpfs (needs root); the test is skipped where it cannot be mounted."""
+def small_tmpfs(
+    tmp_path: Path, environment_unavailable: Callable[[str], NoReturn]
+) -> Iterator[Path]:
+    """A 6 MiB tmpfs (needs root); the test is skipped where it cannot be mounted (a failure
+    under ``LABCTL_REQUIRE_ALL_TESTS``, see conftest)."""
     mnt = tmp_path / "tmpfs"
     mnt.mkdir()
     if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a tmpfs needs root")
+        environment_unavailable("mounting a tmpfs needs root")
     done = subprocess.run(
         ["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)], capture_output=True
     )
     if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+        environment_unavailable(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
     try:
         yield mnt
     finally:

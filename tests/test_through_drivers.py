@@ -19,9 +19,8 @@ from simulators.vcamera import vcamera_unavailable_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.skipif(
-    vcamera_unavailable_reason() is not None, reason=str(vcamera_unavailable_reason())
-)
+# Skipped without the virtual camera, a failure when it is required (CI; see conftest).
+pytestmark = pytest.mark.environment(vcamera_unavailable_reason())
 
 
 def test_run_through_the_drivers(tmp_path: Path) -> None:
