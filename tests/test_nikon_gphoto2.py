@@ -395,7 +395,10 @@ def test_open_identity_close_and_reopen(
         "usb:001,001",
     )
     assert (identity.serial, identity.firmware, identity.lens) == ("0.1", "2.5.11", "")
-    assert identity.extra["manufacturer"] == "GP" and identity.extra["libgphoto2"] == "2.5.34"
+    assert identity.extra["manufacturer"] == "GP"
+    # The library's own version, whichever is installed, above the virtual camera's floor.
+    reported = tuple(int(part) for part in identity.extra["libgphoto2"].split("."))
+    assert reported == libgphoto2_version() and reported > (2, 5, 30)
     assert camera.worker_pid is None and not camera.connected and not pid_alive(pid)
     camera.close()  # idempotent
     # host-side settings went to the feeder's folder, not the user's
