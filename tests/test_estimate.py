@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import stats
 from test_estimate_synth import Drum, Look, grid_frame, render, scaled_look, tile
 
 from labctl.estimate import (
@@ -172,11 +173,10 @@ def test_sigma_reflects_the_scatter() -> None:
 
 
 def test_chi2_limit_matches_the_distribution() -> None:
-    scipy_stats = pytest.importorskip("scipy.stats")
     for dof in (1, 3, 11, 40):
-        exact = float(scipy_stats.chi2.ppf(0.99, dof))
+        exact = float(stats.chi2.ppf(0.99, dof))
         assert abs(chi2_limit(dof) - exact) / exact < 0.03
-    assert abs(chi2_limit(11, 0.05) - float(scipy_stats.chi2.ppf(0.95, 11))) < 0.1
+    assert abs(chi2_limit(11, 0.05) - float(stats.chi2.ppf(0.95, 11))) < 0.1
 
 
 def test_roll_decision_from_numbers() -> None:
