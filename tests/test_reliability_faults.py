@@ -283,5 +283,7 @@ def test_fault_sections_are_validated(tmp_path: Path, section: str, field: str) 
         load_lab(str(path))
     fields = [p.field for p in info.value.problems]
     assert field in fields or any(f.startswith(field) for f in fields), fields
-    for line in str(info.value).splitlines():
-        assert line.startswith(f"{path}: {line.split(': ')[1]}: ")
+    lines = str(info.value).splitlines()
+    assert any(line.startswith(f"{path}: {field}") for line in lines), lines
+    for line in lines:  # FILE: field: reason
+        assert re.fullmatch(rf"{re.escape(str(path))}: faults\.[^:]+: \S.*", line), line
