@@ -40,6 +40,7 @@ speeds deg/s, accelerations deg/s², times seconds.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,7 +90,8 @@ class _SocketGateway(PISocket):  # type: ignore[misc]
 @dataclass(frozen=True)
 class ControllerLimits:
     """What the controller reports at connect: travel range (TMN?/TMX?), closed-loop
-    velocity (VEL?) and its maximum (param 0x0A), acceleration and deceleration."""
+    velocity (VEL?) and its maximum (param 0x0A), acceleration and deceleration (ACC?/DEC?,
+    updated once the lab's ramp is set)."""
 
     min_deg: float
     max_deg: float
@@ -136,13 +138,18 @@ class C867Stage(Stage):
 
     Give either ``port`` (serial device, e.g. ``/dev/ttyUSB0`` or the emulator's pty) with
     ``baudrate``, or ``host``/``tcp_port`` (``PISocket``). ``connect`` opens the link with a
-    reply timeout of ``reply_timeout_s``, reads the identity (``*IDN?``, ``CST?``) and the
-    controller's limits, refuses to run if the lab's :class:`StageLimits` exceed them
-    (:class:`SoftLimitError` / :class:`SpeedLimitError`), sets the controller's ACC/DEC to
-    the lab's ramp so predicted durations hold, and with ``reference_on_connect`` runs
-    :meth:`startup` (servo on, reference with FRF unless already referenced or
-    ``force_reference``). ``expected_model`` guards against the wrong controller on the
-    port (prefix of ``*IDN?`` field 2).
+    reply timeout of ``reply_timeout_s`` and only reads: the identity (``*IDN?``, ``CST?``),
+    the controller's limits and ramp (``TMN?``, ``TMX?``, ``VEL?``, ``SPA? 1 10``,
+    ``ACC?``, ``DEC?``), the servo and reference state (``SVO?``, ``FRF?``). It changes
+    nothing on the controller, so it is safe to repeat (a reconnect, a retried connect, a
+    ``stage info``). ``expected_model`` guards against the wrong controller on the port
+    (prefix of ``*IDN?`` field 2).
+
+    :meth:`~drivers.stage.Stage.make_ready` then prepares the axis: reference mode on
+    (``RON`` if it was off), the lab's ramp (``ACC``/``DEC`` where they differ, so predicted
+    durations hold), servo on, ``FRF`` unless referenced (or ``force_reference``). Lab
+    limits beyond the controller's (:class:`SoftLimitError` / :class:`SpeedLimitError`)
+    are refused there and by every move, before a byte is sent; a stop still works.
     """
 
     def __init__(
@@ -157,7 +164,6 @@ class C867Stage(Stage):
         motion: MotionLogic | None = None,
         axis: str = "1",
         reply_timeout_s: float = 2.0,
-        reference_on_connect: bool = True,
         force_reference: bool = False,
         reference_timeout_s: float = 60.0,
         drain_quiet_s: float = 0.05,
@@ -180,7 +186,6 @@ class C867Stage(Stage):
         self.tcp_port = tcp_port
         self.axis = axis
         self.reply_timeout_s = reply_timeout_s
-        self.reference_on_connect = reference_on_connect
         self.force_reference = force_reference
         self.reference_timeout_s = reference_timeout_s
         self.drain_quiet_s = drain_quiet_s
@@ -195,6 +200,11 @@ class C867Stage(Stage):
         self._servo_known: bool | None = None
         self._referenced_known: bool | None = None
         self._needs_resync = False
+        self._limit_problem: StageError | None = None
+        """Why the lab's limits do not fit the controller's (found at connect, raised by
+        make_ready and by every move)."""
+        self._ramp_set = False
+        """True once the controller's ACC/DEC are the lab's."""
 
     @property
     def where(self) -> str:
@@ -203,7 +213,9 @@ class C867Stage(Stage):
 
     # -- lifecycle -----------------------------------------------------------------------
     def connect(self) -> None:
-        """Open the link, identify, check limits and (by default) run :meth:`startup`."""
+        """Open the link and read identity, limits, ramp, servo and reference state.
+
+        Sends queries only; nothing on the controller changes (idempotent)."""
         with self._lock:
             if self._dev is not None:
                 return
@@ -238,12 +250,9 @@ class C867Stage(Stage):
                         f"({type(dev.gcsdevice).__name__})"
                     )
                 self._identify()
-                self._check_controller_limits()
-                if self.reference_on_connect:
-                    self.startup(force_reference=self.force_reference)
-                else:
-                    self.servo_on()
-                    self.is_referenced()
+                self._read_controller_limits()
+                self.servo_on()
+                self.is_referenced()
             except BaseException:
                 self.close()
                 raise
@@ -270,20 +279,18 @@ class C867Stage(Stage):
             raise StageConnectionError("the C-867 has not been connected yet")
         return self._identity
 
-    def startup(self, force_reference: bool = False) -> None:
-        """Servo on (``SVO``), reference mode on (``RON`` if it was off), and reference
-        (``FRF``) if ``FRF?`` reads 0 or ``force_reference``; verified with ``FRF?``."""
+    def _prepare_axis(self) -> None:
+        """For :meth:`make_ready`: refuse lab limits beyond the controller's, reference
+        mode on (``RON? <axis>``, ``RON <axis> 1`` if off), the lab's ramp (``ACC``/``DEC``)."""
         with self._lock:
-            self.set_servo(True)
-            ron = self._call(
-                f"RON? {self.axis}", lambda: bool(self._device().qRON(self.axis)[self.axis])
-            )
+            self._device()
+            if self._limit_problem is not None:
+                raise self._limit_problem
+            ax = self.axis
+            ron = self._call(f"RON? {ax}", lambda: bool(self._device().qRON(ax)[ax]))
             if not ron:
-                self._call(f"RON {self.axis} 1", lambda: self._device().RON(self.axis, True))
-            if force_reference or not self.is_referenced():
-                self.reference(self.reference_timeout_s)
-            if not self.is_referenced():
-                raise NotReferencedError("C-867: FRF finished but FRF? still reads 0", code=5)
+                self._call(f"RON {ax} 1", lambda: self._device().RON(ax, True))
+            self._set_ramp()
 
     # -- helpers -------------------------------------------------------------------------
     def _device(self) -> Any:
@@ -310,7 +317,8 @@ class C867Stage(Stage):
             extra={"idn": idn, "link": self.where, "axis": self.axis},
         )
 
-    def _check_controller_limits(self) -> None:
+    def _read_controller_limits(self) -> None:
+        """Read travel range, velocities and ramp (queries only); note a lab-limit problem."""
         dev, ax = self._device(), self.axis
         tmn = float(self._call(f"TMN? {ax}", lambda: dev.qTMN(ax)[ax]))
         tmx = float(self._call(f"TMX? {ax}", lambda: dev.qTMX(ax)[ax]))
@@ -321,24 +329,20 @@ class C867Stage(Stage):
         acc = float(self._call(f"ACC? {ax}", lambda: dev.qACC(ax)[ax]))
         dec = float(self._call(f"DEC? {ax}", lambda: dev.qDEC(ax)[ax]))
         lim = self.limits
+        self._limit_problem = None
         if lim.min_deg < tmn or lim.max_deg > tmx:
-            raise SoftLimitError(
+            self._limit_problem = SoftLimitError(
                 f"the lab's soft limits [{lim.min_deg:g}, {lim.max_deg:g}] deg exceed the "
                 f"C-867's travel range [{tmn:g}, {tmx:g}] deg (TMN?/TMX?); narrow them in "
                 "the lab file"
             )
-        if lim.max_speed_deg_s > vmax:
-            raise SpeedLimitError(
+        elif lim.max_speed_deg_s > vmax:
+            self._limit_problem = SpeedLimitError(
                 f"the lab's maximum speed {lim.max_speed_deg_s:g} deg/s exceeds the C-867's "
                 f"maximum closed-loop velocity {vmax:g} deg/s (parameter 0x0A)"
             )
-        if acc != lim.acceleration_deg_s2:
-            self._call(f"ACC {ax}", lambda: dev.ACC(ax, float(lim.acceleration_deg_s2)))
-        if dec != lim.deceleration_deg_s2:
-            self._call(f"DEC {ax}", lambda: dev.DEC(ax, float(lim.deceleration_deg_s2)))
-        self.controller_limits = ControllerLimits(
-            tmn, tmx, vel, vmax, lim.acceleration_deg_s2, lim.deceleration_deg_s2
-        )
+        self._ramp_set = acc == lim.acceleration_deg_s2 and dec == lim.deceleration_deg_s2
+        self.controller_limits = ControllerLimits(tmn, tmx, vel, vmax, acc, dec)
         assert self._identity is not None
         extra = dict(self._identity.extra)
         extra.update(
@@ -352,6 +356,27 @@ class C867Stage(Stage):
         )
         i = self._identity
         self._identity = StageIdentity(i.backend, i.model, i.serial, i.firmware, i.stage, extra)
+
+    @property
+    def limit_problem(self) -> StageError | None:
+        """Why the lab's limits do not fit this controller (None when they do; read at
+        connect). Motion is refused while there is one; a stop is not."""
+        return self._limit_problem
+
+    def _set_ramp(self) -> None:
+        """``ACC``/``DEC`` to the lab's ramp, unless the controller already has it."""
+        if self._ramp_set:
+            return
+        dev, ax, lim = self._device(), self.axis, self.limits
+        self._call(f"ACC {ax}", lambda: dev.ACC(ax, float(lim.acceleration_deg_s2)))
+        self._call(f"DEC {ax}", lambda: dev.DEC(ax, float(lim.deceleration_deg_s2)))
+        self._ramp_set = True
+        if self.controller_limits is not None:
+            self.controller_limits = dataclasses.replace(
+                self.controller_limits,
+                acceleration_deg_s2=lim.acceleration_deg_s2,
+                deceleration_deg_s2=lim.deceleration_deg_s2,
+            )
 
     def _call(
         self,
@@ -587,14 +612,18 @@ class C867Stage(Stage):
             self.motion.resolve_speed(speed_deg_s)
             self.motion.check_target(angle_deg)
             self._device()
+            if self._limit_problem is not None:
+                raise self._limit_problem
             if self._servo_known is not True:
                 raise ServoOffError(
-                    f"move to {angle_deg:g} deg refused: the servo is off (call startup)", code=5
+                    f"move to {angle_deg:g} deg refused: the servo is off (make the axis "
+                    "ready first)",
+                    code=5,
                 )
             if self._referenced_known is not True:
                 raise NotReferencedError(
                     f"move to {angle_deg:g} deg refused: the axis is not referenced "
-                    "(call reference or startup)",
+                    "(make the axis ready first)",
                     code=5,
                 )
             super().move_to(angle_deg, speed_deg_s)
@@ -603,6 +632,7 @@ class C867Stage(Stage):
         """``VEL <axis> <speed>`` then ``MOV <axis> <target>``."""
         ax, speed, target = self.axis, float(speed_deg_s), float(target_deg)
         with self._lock:
+            self._set_ramp()
             self._call(
                 f"VEL {ax} {speed:.12g}",
                 lambda: self._device().VEL(ax, speed),

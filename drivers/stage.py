@@ -19,7 +19,13 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Self
 
-from drivers.errors import SoftLimitError, SpeedLimitError, StageError, StageTimeoutError
+from drivers.errors import (
+    NotReferencedError,
+    SoftLimitError,
+    SpeedLimitError,
+    StageError,
+    StageTimeoutError,
+)
 from drivers.identity import flat_identity
 from labctl.clock import Clock
 
@@ -155,13 +161,47 @@ class MotionLogic:
             clock.sleep_s(min(self.poll_interval_s, deadline - now))
 
 
+@dataclass(frozen=True)
+class Readiness:
+    """What :meth:`Stage.make_ready` found and did."""
+
+    servo_was_on: bool
+    was_referenced: bool
+    referenced_now: bool
+    """True when a reference move (FRF) ran: the axis turned to its reference switch."""
+    position_deg: float
+    """Position once ready, degrees."""
+
+    def describe(self) -> str:
+        """One line: what was found and done."""
+        servo = "servo was on" if self.servo_was_on else "servo switched on"
+        if self.referenced_now:
+            ref = "reference move (FRF) run" + (
+                " (forced; it was referenced)" if self.was_referenced else ""
+            )
+        else:
+            ref = "already referenced"
+        return f"{servo}, {ref}, at {self.position_deg:.4f} deg"
+
+
 class Stage(ABC):
     """A one-axis rotation stage (PI M-660 on a C-867, or a simulation of it).
 
     Subclasses implement the ``_`` methods; they receive only validated arguments. Moves are
     non-blocking: ``move_to`` returns once the controller accepted the target; call
     ``wait_on_target`` to wait for the end of the move.
+
+    Motion only when asked: :meth:`connect` of every backend opens the link and reads the
+    state, nothing else (no servo switching, no referencing, no setting that changes the
+    controller). The one operation that may turn the axis without a target being given is
+    :meth:`make_ready` (servo on, reference when needed), which only the operator's
+    ``stage reference``/``stage move`` and a run call.
     """
+
+    force_reference: bool = False
+    """Reference in :meth:`make_ready` even when the axis already is (the lab's choice)."""
+    reference_timeout_s: float = 60.0
+    """How long a reference move may take, s."""
 
     def __init__(
         self, limits: StageLimits, clock: Clock, motion: MotionLogic | None = None
@@ -243,6 +283,46 @@ class Stage(ABC):
     @abstractmethod
     def _start_move(self, target_deg: float, speed_deg_s: float) -> None:
         """Send the validated velocity and absolute target to the device."""
+
+    def _prepare_axis(self) -> None:  # noqa: B027 - a hook; most backends need nothing
+        """Backend settings :meth:`make_ready` applies before the servo goes on; they must
+        not move the axis (the C-867: reference mode, the lab's ramp). Default: none."""
+
+    # -- making the axis ready, written once ---------------------------------------------
+    def make_ready(
+        self,
+        *,
+        force_reference: bool | None = None,
+        notify: Callable[[str], None] | None = None,
+    ) -> Readiness:
+        """Make the axis ready for moves: servo on, then reference unless already referenced.
+
+        The only operation that turns the axis without a target. ``force_reference`` (default
+        :attr:`force_reference`) references even a referenced axis. ``notify`` receives one
+        line *before* a reference move starts, so the operator (and a run file) learns that
+        the stage is about to turn. Raises :class:`NotReferencedError` if the axis still
+        reads unreferenced afterwards.
+        """
+        force = self.force_reference if force_reference is None else force_reference
+        self._prepare_axis()
+        servo_was_on = self.servo_on()
+        if not servo_was_on:
+            self.set_servo(True)
+        was_referenced = self.is_referenced()
+        referenced_now = force or not was_referenced
+        if referenced_now:
+            if notify is not None:
+                why = "reference forced by the lab" if was_referenced else "axis not referenced"
+                notify(
+                    f"{why}: running the reference move (FRF) from "
+                    f"{self.position_deg():.4f} deg; the stage turns to its reference switch"
+                )
+            self.reference(self.reference_timeout_s)
+            if not self.is_referenced():
+                raise NotReferencedError(
+                    "the reference move ended but the axis still reads unreferenced", code=5
+                )
+        return Readiness(servo_was_on, was_referenced, referenced_now, self.position_deg())
 
     # -- motion, written once ------------------------------------------------------------
     def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:

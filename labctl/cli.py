@@ -316,11 +316,12 @@ def cmd_stage(args: argparse.Namespace, out: TextIO) -> int:
             stage.stop()
             print(f"stopped at {stage.position_deg():.4f} deg", file=out)
             return 0
-        if not stage.servo_on():
-            stage.set_servo(True)
-        if args.action == "reference" or not stage.is_referenced():
-            stage.reference()
-            print(f"referenced; position {stage.position_deg():.4f} deg", file=out)
+        ready = stage.make_ready(
+            force_reference=True if args.action == "reference" else None,
+            notify=lambda line: print(line, file=out, flush=True),
+        )
+        if ready.referenced_now:
+            print(f"referenced; position {ready.position_deg:.4f} deg", file=out)
         if args.action == "move":
             stage.move_to(args.angle_deg, args.speed_deg_s)
             stage.wait_on_target()

@@ -262,8 +262,6 @@ class Engine:
         self._settings = CameraSettings()
         self._camera_lost = False
         self._camera_lost_at_s = 0.0
-        self._stage_ready = False
-        """True once the axis was seen servo on and referenced (a reconnect then moves nothing)."""
         self._stage_failures = 0
 
     # -- time helpers ----------------------------------------------------------------------
@@ -292,6 +290,11 @@ class Engine:
 
     def _event(self, message: str) -> None:
         self.recorder.event(self.clock.now_s(), self.step_name, message)
+
+    def _announce(self, message: str) -> None:
+        """Tell the operator and the run file (before the stage turns by itself)."""
+        self.reporter.note(message)
+        self._event(message)
 
     # -- interrupts and the stop -------------------------------------------------------------
     def interrupt(self, signal_name: str) -> bool:
@@ -324,9 +327,9 @@ class Engine:
         """Send the stage stop and return once it went out (from any thread).
 
         From the first call on, the engine commands no further motion. A stop that failed
-        because the link dropped is sent again after a reconnect, once the axis was seen
-        referenced (reconnecting an unreferenced axis would reference it: a move); if that
-        fails too, the reason is kept in :attr:`stop_error` and the next call tries again.
+        because the link dropped is sent again after a reconnect (a connect only reads); if
+        that fails too, the reason is kept in :attr:`stop_error` and the next call tries
+        again.
         """
         self._stop_sent.set()
         with self._motion_lock:
@@ -336,8 +339,6 @@ class Engine:
                 try:
                     self.stage.stop()
                 except StageConnectionError:
-                    if not self._stage_ready:
-                        raise
                     with contextlib.suppress(DeviceError):
                         self.stage.close()
                     self.stage.connect()
@@ -385,11 +386,8 @@ class Engine:
     def _connect(self) -> None:
         self._begin_step("connect", 0.0, "stage: servo on, reference; camera: configure")
         self.stage.connect()
-        if not self._stage_op("servo query", self.stage.servo_on):
-            self._stage_op("servo on", lambda: self.stage.set_servo(True))
-        if not self._stage_op("reference query", self.stage.is_referenced):
-            self.stage.reference()
-        self._stage_ready = True
+        ready = self.stage.make_ready(notify=self._announce)
+        self._event(f"stage ready: {ready.describe()}")
         self._checkpoint()
         self.camera.connect()
         cam = self.p.camera
@@ -426,9 +424,7 @@ class Engine:
                     self._reconnect_stage()
 
     def _reconnect_stage(self) -> None:
-        if not self._stage_ready:
-            self._event("stage link lost before the axis was referenced: not reconnected")
-            return
+        """Close and connect again; a connect only reads, so this never references."""
         with contextlib.suppress(DeviceError):
             self.stage.close()
         try:

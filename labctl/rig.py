@@ -130,11 +130,13 @@ def open_stage(lab: Lab, clock: Clock | None = None) -> Stage:
     if lab.stage.backend == "sim":
         from simulators.sim_stage import SimStage
 
-        return SimStage(
+        stage = SimStage(
             clock or VirtualClock(),
             lab.stage.limits(),
             reference_duration_s=lab.sim.reference_duration_s,
         )
+        stage.force_reference = lab.stage.force_reference
+        return stage
     if lab.stage.backend == "c867-emulator":
         raise UserError(
             f"{lab.lab.name}: the emulated C-867 exists only during a run; for stage "
@@ -380,6 +382,7 @@ def _sim_rig(p: Protocol, lab: Lab, seed: int) -> Rig:
         kinematics=axis,
         reference_duration_s=lab.sim.reference_duration_s,
     )
+    stage.force_reference = lab.stage.force_reference
     camera, camera_faults = _sim_camera(renderer, clock, lab)
     return Rig(
         stage,

@@ -8,6 +8,7 @@ set short (0.25 s) so the fault tests stay fast.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -66,12 +67,18 @@ def emu(clock: VirtualClock, kin: AxisKinematics) -> Iterator[C867Emulator]:
         yield e
 
 
+@contextlib.contextmanager
+def _ready(where: str | int, clock: Clock, **kw: object) -> Iterator[C867Stage]:
+    """Connected and made ready (servo on, referenced), closed afterwards."""
+    with _stage(where, clock, **kw) as s:
+        s.make_ready()
+        yield s
+
+
 @pytest.fixture
 def stage(emu: C867Emulator, clock: VirtualClock) -> Iterator[C867Stage]:
-    s = _stage(emu.slave_path, clock)
-    s.connect()
-    yield s
-    s.close()
+    with _ready(emu.slave_path, clock) as s:
+        yield s
 
 
 def _pairs(lines: list[str]) -> list[str]:
@@ -84,32 +91,27 @@ def _quiet(emu: C867Emulator, mark: int, window_s: float = 0.05) -> bool:
     return not emu.wait_for(lambda log: len(log) > mark, window_s)
 
 
-# -- connect / startup ---------------------------------------------------------------------
-def test_connect_and_startup_protocol(emu: C867Emulator, clock: VirtualClock) -> None:
-    stage = _stage(emu.slave_path, clock)
-    stage.connect()
-    try:
-        rx = emu.received()
-        head = [
-            "CSV?", "ERR?",  # pipython: GCS version -> GCS2Device
-            "ERR?",  # driver: resynchronise, clear the error register
-            "*IDN?", "ERR?", "CST? 1", "ERR?",
-            "TMN? 1", "ERR?", "TMX? 1", "ERR?", "VEL? 1", "ERR?",
-            "SPA? 1 10", "ERR?", "HPA?", "ERR?",  # pipython fetches HPA? for the type
-            "ACC? 1", "ERR?", "DEC? 1", "ERR?",
-            "SVO 1 1", "ERR?", "RON? 1", "ERR?", "FRF? 1", "ERR?",
-            "*IDN?", "ERR?",  # pipython looks up the device name on FRF
-            "FRF 1", "ERR?",
-        ]  # fmt: skip
-        assert rx[: len(head)] == head
-        polls = rx[len(head) :]
-        assert set(polls) == {"FRF? 1", "ERR?"} and len(polls) % 2 == 0
-        # Polled every 10 ms of clock until the 0.05 s reference ended, then verified once.
-        assert 6 <= len(polls) // 2 <= 8
-        assert emu.transcript()[:4] == [("->", "CSV?"), ("<-", "2.0"), ("->", "ERR?"), ("<-", "0")]
-        replies = [r for d, r in emu.transcript() if d == "<-"]
-        assert "1=M-660.55" in replies and "1 0xA=720" in replies
-        assert replies[-2:] == ["1=1", "0"]
+# -- connect reads, make_ready prepares ------------------------------------------------------
+CONNECT_LINES = [
+    "CSV?", "ERR?",  # pipython: GCS version -> GCS2Device
+    "ERR?",  # driver: resynchronise, clear the error register
+    "*IDN?", "ERR?", "CST? 1", "ERR?",
+    "TMN? 1", "ERR?", "TMX? 1", "ERR?", "VEL? 1", "ERR?",
+    "SPA? 1 10", "ERR?", "HPA?", "ERR?",  # pipython fetches HPA? for the type
+    "ACC? 1", "ERR?", "DEC? 1", "ERR?",
+    "SVO? 1", "ERR?", "FRF? 1", "ERR?",
+]  # fmt: skip
+"""Everything a connect sends: queries only."""
+
+
+def test_connect_only_reads(emu: C867Emulator, clock: VirtualClock) -> None:
+    limits = StageLimits(
+        min_deg=-10, max_deg=10, acceleration_deg_s2=2000, deceleration_deg_s2=3000
+    )
+    with _stage(emu.slave_path, clock, limits=limits) as stage:
+        assert emu.received() == CONNECT_LINES
+        assert all(line.split()[0].endswith("?") for line in emu.received())
+        assert not emu.controller.servo_on and not emu.controller.referenced
         ident = stage.identity()
         assert (ident.backend, ident.model, ident.serial, ident.firmware, ident.stage) == (
             "pi_c867",
@@ -121,42 +123,78 @@ def test_connect_and_startup_protocol(emu: C867Emulator, clock: VirtualClock) ->
         assert ident.extra["tmx_deg"] == "1e+09" and ident.extra["max_velocity_deg_s"] == "720"
         assert stage.controller_limits is not None
         assert stage.controller_limits.max_velocity_deg_s == 720.0
+        assert stage.controller_limits.acceleration_deg_s2 == 5000.0  # as read, not set
+        assert not stage.servo_on() and not stage.is_referenced()
+    # A reconnect reads the same again and still changes nothing.
+    mark = emu.log_mark()
+    with _stage(emu.slave_path, clock, limits=limits):
+        assert emu.received(mark) == CONNECT_LINES
+    assert not emu.controller.servo_on and not emu.controller.referenced
+
+
+def test_make_ready_protocol(emu: C867Emulator, clock: VirtualClock, kin: AxisKinematics) -> None:
+    limits = StageLimits(
+        min_deg=-10, max_deg=10, acceleration_deg_s2=2000, deceleration_deg_s2=3000
+    )
+    with _stage(emu.slave_path, clock, limits=limits) as stage:
+        mark = emu.log_mark()
+        notes: list[str] = []
+        ready = stage.make_ready(notify=notes.append)
+        rx = emu.received(mark)
+        head = [
+            "RON? 1", "ERR?",
+            "ACC 1 2000", "ERR?", "DEC 1 3000", "ERR?",  # the lab's ramp
+            "SVO? 1", "ERR?", "SVO 1 1", "ERR?", "FRF? 1", "ERR?",
+            "POS? 1", "ERR?",  # for the notice before the reference move
+            "*IDN?", "ERR?",  # pipython looks up the device name on FRF
+            "FRF 1", "ERR?",
+        ]  # fmt: skip
+        assert rx[: len(head)] == head
+        polls = rx[len(head) : -2]
+        assert set(polls) == {"FRF? 1", "ERR?"} and len(polls) % 2 == 0
+        # Polled every 10 ms of clock until the 0.05 s reference ended, then verified once.
+        assert 7 <= len(polls) // 2 <= 9
+        assert rx[-2:] == ["POS? 1", "ERR?"]
+        assert (kin.accel_deg_s2, kin.decel_deg_s2) == (2000.0, 3000.0)
         assert emu.controller.servo_on and emu.controller.referenced
-    finally:
-        stage.close()
+        assert ready.referenced_now and not ready.servo_was_on and not ready.was_referenced
+        assert len(notes) == 1 and "axis not referenced: running the reference move" in notes[0]
+        assert ready.describe() == ("servo switched on, reference move (FRF) run, at 0.0000 deg")
 
 
 def test_already_referenced_skips_frf_unless_forced(emu: C867Emulator, clock: VirtualClock) -> None:
     emu.controller.power_up(servo=True, referenced=True)
     with _stage(emu.slave_path, clock) as stage:
-        assert "FRF 1" not in emu.received() and stage.is_referenced()
+        notes: list[str] = []
+        ready = stage.make_ready(notify=notes.append)
+        assert "FRF 1" not in emu.received() and "SVO 1 1" not in emu.received()
+        assert not ready.referenced_now and notes == []
     mark = emu.log_mark()
-    with _stage(emu.slave_path, clock, force_reference=True):
+    with _stage(emu.slave_path, clock, force_reference=True) as stage:
+        stage.make_ready(notify=notes.append)
         assert "FRF 1" in emu.received(mark)
-
-
-def test_ramp_is_set_to_the_labs(
-    emu: C867Emulator, clock: VirtualClock, kin: AxisKinematics
-) -> None:
-    limits = StageLimits(
-        min_deg=-10, max_deg=10, acceleration_deg_s2=2000, deceleration_deg_s2=3000
-    )
-    with _stage(emu.slave_path, clock, limits=limits, reference_on_connect=False):
-        rx = emu.received()
-        assert "ACC 1 2000" in rx and "DEC 1 3000" in rx
-        assert (kin.accel_deg_s2, kin.decel_deg_s2) == (2000.0, 3000.0)
-        assert rx[-4:] == ["SVO? 1", "ERR?", "FRF? 1", "ERR?"]  # no startup: state only
+        assert notes and notes[0].startswith("reference forced by the lab")
 
 
 def test_refuses_lab_limits_beyond_the_controllers(clock: VirtualClock) -> None:
     narrow = C867Config(travel_min_deg=-100.0, travel_max_deg=100.0)
-    with C867Emulator(clock, config=narrow) as e:
+    with C867Emulator(clock, config=narrow) as e, _stage(e.start_pty(), clock) as stage:
+        assert stage.limit_problem is not None
+        mark = e.log_mark()
         with pytest.raises(SoftLimitError, match=r"exceed the C-867's travel range \[-100, 100\]"):
-            _stage(e.start_pty(), clock).connect()
-        assert "SVO 1 1" not in e.received()  # refused before anything moved
+            stage.make_ready()
+        with pytest.raises(SoftLimitError, match="travel range"):
+            stage.move_to(10.0)
+        assert e.received(mark) == []  # refused before anything was sent
+        stage.stop()  # a stop still goes out
+        assert e.received(mark)[0] == "HLT 1"
     slow = C867Config(max_velocity_deg_s=360.0)
-    with C867Emulator(clock, config=slow) as e, pytest.raises(SpeedLimitError, match="360"):
-        _stage(e.start_pty(), clock).connect()
+    with (
+        C867Emulator(clock, config=slow) as e,
+        _stage(e.start_pty(), clock) as stage,
+        pytest.raises(SpeedLimitError, match="360"),
+    ):
+        stage.make_ready()
 
 
 def test_refuses_another_controller(clock: VirtualClock) -> None:
@@ -201,7 +239,7 @@ def test_move_protocol_and_duration(
 def test_move_takes_kinematic_time_on_a_scaled_clock() -> None:
     clock = ScaledClock(2.0)
     axis = AxisKinematics(clock, 0.0, 5000.0, 5000.0)
-    with C867Emulator(clock, axis, CONFIG) as e, _stage(e.start_pty(), clock) as stage:
+    with C867Emulator(clock, axis, CONFIG) as e, _ready(e.start_pty(), clock) as stage:
         t0 = clock.now_s()
         stage.move_and_wait(45.0, 720.0)
         elapsed = clock.now_s() - t0
@@ -238,7 +276,7 @@ def test_queries_protocol(stage: C867Stage, emu: C867Emulator, clock: VirtualClo
 
 def test_stop_falls_back_to_stop_all(clock: VirtualClock) -> None:
     no_hlt = C867Config(reference_duration_s=0.05, disabled_commands=frozenset({"HLT"}))
-    with C867Emulator(clock, config=no_hlt) as e, _stage(e.start_pty(), clock) as stage:
+    with C867Emulator(clock, config=no_hlt) as e, _ready(e.start_pty(), clock) as stage:
         stage.move_to(500.0, 100.0)
         mark = e.log_mark()
         stage.stop()
@@ -252,7 +290,7 @@ def test_stop_falls_back_to_stop_all(clock: VirtualClock) -> None:
 def test_hlt_reaches_the_controller_within_100_ms_of_an_interrupt() -> None:
     clock = ScaledClock(1.0)
     axis = AxisKinematics(clock, 0.0, 5000.0, 5000.0)
-    with C867Emulator(clock, axis, CONFIG) as e, _stage(e.start_pty(), clock) as stage:
+    with C867Emulator(clock, axis, CONFIG) as e, _ready(e.start_pty(), clock) as stage:
         stage.move_to(3600.0, 90.0)
         interrupted_at: list[float] = []
 
@@ -292,7 +330,7 @@ def test_unsafe_moves_are_refused_before_any_byte(stage: C867Stage, emu: C867Emu
 def test_moves_while_unreferenced_or_servo_off_are_refused_before_any_byte(
     emu: C867Emulator, clock: VirtualClock
 ) -> None:
-    with _stage(emu.slave_path, clock, reference_on_connect=False) as stage:
+    with _stage(emu.slave_path, clock) as stage:
         mark = emu.log_mark()
         with pytest.raises(ServoOffError) as servo:
             stage.move_to(10.0)
@@ -354,7 +392,7 @@ def test_error_10_and_15(stage: C867Stage, emu: C867Emulator, clock: VirtualCloc
     assert stopped.value.code == 10
     assert stage.position_deg() == 0.0  # the register was read and cleared
     # Wrong axis: the controller stays silent and sets 15; the resync reports it.
-    wrong = _stage(emu.slave_path, clock, axis="2", reference_on_connect=False)
+    wrong = _stage(emu.slave_path, clock, axis="2")
     with pytest.raises(StageError) as bad_axis:
         wrong.connect()
     assert bad_axis.value.code == 15
@@ -498,6 +536,7 @@ def test_tcp_disconnect_and_reconnect(clock: VirtualClock) -> None:
         stage = _stage(port, clock)
         stage.connect()
         try:
+            stage.make_ready()
             stage.move_and_wait(20.0, 200.0)
             e.disconnect()
             with pytest.raises(StageConnectionError):

@@ -66,9 +66,10 @@ unsafe_speeds = st.one_of(
 
 @pytest.fixture
 def ready_stage(emulator: C867Emulator) -> Iterator[C867Stage]:
-    """Connected, servo on and referenced (the driver's startup)."""
+    """Connected, servo on and referenced (make_ready)."""
     stage = connected(emulator)
     try:
+        stage.make_ready()
         yield stage
     finally:
         stage.close()
@@ -101,6 +102,7 @@ def test_relative_moves_beyond_the_limits_send_only_the_target_query(
 ) -> None:
     stage = connected(emulator)
     try:
+        stage.make_ready()
         mark = emulator.log_mark()
         with pytest.raises(SoftLimitError):
             stage.move_by(150.0)
@@ -111,7 +113,7 @@ def test_relative_moves_beyond_the_limits_send_only_the_target_query(
 
 
 def test_moves_with_the_servo_off_or_unreferenced_send_nothing(emulator: C867Emulator) -> None:
-    stage = connected(emulator, reference_on_connect=False)  # power-up: servo off, no ref
+    stage = connected(emulator)  # power-up: servo off, no ref (connect only reads)
     try:
         mark = emulator.log_mark()
         with pytest.raises(ServoOffError):
