@@ -41,7 +41,7 @@ from labctl.analysis.runs import Analysis, RunResult, analyze_run, combine
 from labctl.cli import main
 from labctl.clock import VirtualClock
 from labctl.rig import _sample_config
-from labctl.store_reader import open_run
+from labctl.store import open_run
 from simulators.kinematics import AxisKinematics
 from simulators.world import World
 

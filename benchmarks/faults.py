@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from labctl.cli import main as labctl  # noqa: E402
-from labctl.store_reader import open_run  # noqa: E402
+from labctl.store import open_run  # noqa: E402
 from tests.test_reliability_kill import kill_and_check  # noqa: E402
 
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")

@@ -2,7 +2,7 @@
 
 The abstract interfaces live in :mod:`drivers.stage` and :mod:`drivers.camera`; the real
 backends are :mod:`drivers.pi_c867` (PI C-867 via pipython) and
-:mod:`drivers.nikon_gphoto2` (Nikon D7100 via python-gphoto2). Nothing here imports the
+:mod:`drivers.nikon` (Nikon D7100 via python-gphoto2). Nothing here imports the
 simulators.
 """
 

@@ -216,7 +216,7 @@ def _show_lines(run: Any) -> list[str]:
 
 
 def cmd_show(args: argparse.Namespace, out: TextIO) -> int:
-    from labctl.store_reader import open_run
+    from labctl.store import open_run
 
     with open_run(args.run) as run:
         report = run.verify() if args.verify else None
@@ -486,7 +486,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 0
     except Exception as exc:
-        from labctl.store_layout import RunFileError
+        from labctl.store import RunFileError
 
         if not isinstance(exc, RunFileError):
             raise

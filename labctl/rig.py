@@ -114,7 +114,7 @@ def real_stage(lab: Lab, clock: Clock) -> Stage:
 
 def _nikon(lab: Lab, clock: Clock) -> Camera:
     """The gphoto2 camera configured from the lab file (no connection yet)."""
-    from drivers.nikon_gphoto2 import NikonCamera
+    from drivers.nikon import NikonCamera
 
     c = lab.camera
     return NikonCamera(
@@ -435,7 +435,7 @@ def _emulated_c867_rig(p: Protocol, lab: Lab, seed: int, time_scale: float) -> R
 
 def _through_drivers_rig(p: Protocol, lab: Lab, seed: int, time_scale: float) -> Rig:
     """pipython ↔ pty ↔ emulator and gphoto2 ↔ vusb ↔ renderer on one scaled clock."""
-    from drivers.nikon_gphoto2 import NikonCamera
+    from drivers.nikon import NikonCamera
     from drivers.pi_c867 import C867Stage
     from simulators.sim_camera import encode_jpeg
     from simulators.vcamera import VCAMERA_MODEL, VirtualCameraFeeder, vcamera_unavailable_reason

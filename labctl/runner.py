@@ -108,7 +108,7 @@ class StoreRecorder:
         stage_deg: float,
         theta_true_deg: FloatArray | None,
     ) -> None:
-        from labctl.store_layout import QUALITY_LABELS
+        from labctl.store import QUALITY_LABELS
 
         codes = np.array([QUALITY_LABELS[q] for q in reading.quality], dtype=np.uint8)
         with self._lock:
@@ -199,7 +199,7 @@ def make_run_id(batch: str, when: dt.datetime) -> str:
 
 
 def _provenance(req: RunRequest, rig: Rig) -> dict[str, Any]:
-    from labctl.store_provenance import collect_provenance
+    from labctl.store import collect_provenance
 
     extra: dict[str, Any] = {"rig": rig.kind, "lab_source": req.lab.source}
     if "time_scale" in rig.notes:
@@ -267,8 +267,7 @@ def _run_on_rig(
     meter_factory: Any,
 ) -> int:
     from labctl.estimate_meter import EstimateMeter
-    from labctl.store import RunWriter
-    from labctl.store_layout import RunFileError
+    from labctl.store import RunFileError, RunWriter
 
     p = req.protocol.protocol
     signals = _Signals()

@@ -13,7 +13,7 @@ when the camera was opened. The working recipe (gphoto2 camera spec §1.7) is th
   camera answers "store full" to its 27th capture since its driver was loaded).
 
 :class:`VirtualCameraFeeder` does all of this. It implements the driver's
-:class:`drivers.nikon_gphoto2.CaptureHooks` (``before_session``, ``before_capture``), asks a
+:class:`drivers.nikon.CaptureHooks` (``before_session``, ``before_capture``), asks a
 frame source (``Callable[[], bytes]`` returning a JPEG: the simulated world's renderer and
 encoder, or a test's pattern) for each frame, keeps what it served by sequence number and can
 tell which served frame a downloaded file is. :meth:`environment` is what the worker process

@@ -16,7 +16,7 @@ from PIL import Image
 from labctl.analysis import cli
 from labctl.analysis.runs import Analysis, analyze
 from labctl.cli import main
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "record.frames=40", "--set", "record.duration_s=20000"]

@@ -13,8 +13,7 @@ from PIL import Image
 from labctl.analysis.heatmap import heat_map, select_pairs
 from labctl.analysis.runs import analyze_avalanche
 from labctl.protocol import load_protocol
-from labctl.store_layout import DrumGeometry
-from labctl.store_reader import Avalanche
+from labctl.store import Avalanche, DrumGeometry
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 320, 220

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from nikon_faults import WorkerFaults
 from numpy.typing import NDArray
 from PIL import Image
 
@@ -36,13 +37,14 @@ from drivers.errors import (
     CameraTimeoutError,
     CameraUnsupportedError,
 )
-from drivers.nikon_gphoto2 import (
+from drivers.nikon import (
     GP_ERRORS,
     CameraWatchdogError,
     CameraWorkerDiedError,
     NikonCamera,
     RetryPolicy,
     WatchdogTimeouts,
+    WorkerSession,
     camera_error,
     classify_gp_error,
     detect_cameras,
@@ -135,6 +137,11 @@ def no_leftovers() -> Iterator[None]:
 @pytest.fixture
 def clock() -> VirtualClock:
     return VirtualClock()
+
+
+@pytest.fixture
+def faults() -> WorkerFaults:
+    return WorkerFaults()
 
 
 @pytest.fixture
@@ -557,14 +564,14 @@ def test_preview_is_unsupported_on_the_virtual_camera(
 
 @needs_vcam
 def test_watchdog_kills_a_hung_call_and_the_next_capture_reconnects(
-    feeder: VirtualCameraFeeder, make_camera: Callable[..., NikonCamera]
+    feeder: VirtualCameraFeeder, make_camera: Callable[..., NikonCamera], faults: WorkerFaults
 ) -> None:
-    camera = make_camera(timeouts=WatchdogTimeouts(capture_margin_s=1.0))
+    camera = make_camera(timeouts=WatchdogTimeouts(capture_margin_s=1.0), worker_factory=faults)
     camera.configure(CameraSettings(shutter_s=0.02))
     assert_served(camera.capture().raw, feeder)
     old_pid = camera.worker_pid
     assert old_pid is not None
-    camera.inject_worker_fault("capture", "hang", 60.0)
+    faults.inject("capture", "hang", 60.0)
     started = time.perf_counter()
     with pytest.raises(CameraTimeoutError, match=r"did not return within 1\.02 s") as info:
         camera.capture()
@@ -583,10 +590,10 @@ def test_watchdog_kills_a_hung_call_and_the_next_capture_reconnects(
 
 @needs_vcam
 def test_a_crashing_worker_is_replaced(
-    feeder: VirtualCameraFeeder, make_camera: Callable[..., NikonCamera]
+    feeder: VirtualCameraFeeder, make_camera: Callable[..., NikonCamera], faults: WorkerFaults
 ) -> None:
-    camera = make_camera()
-    camera.inject_worker_fault("capture", "crash")
+    camera = make_camera(worker_factory=faults)
+    faults.inject("capture", "crash")
     with pytest.raises(CameraDisconnectedError, match="SIGSEGV") as info:
         camera.capture()
     assert isinstance(info.value, CameraWorkerDiedError)
@@ -609,11 +616,14 @@ def test_old_worker_is_restarted_between_captures(
 
 @needs_vcam
 def test_library_errors_are_retried_on_the_clock_or_reconnected(
-    feeder: VirtualCameraFeeder, clock: VirtualClock, make_camera: Callable[..., NikonCamera]
+    feeder: VirtualCameraFeeder,
+    clock: VirtualClock,
+    make_camera: Callable[..., NikonCamera],
+    faults: WorkerFaults,
 ) -> None:
-    camera = make_camera()
+    camera = make_camera(worker_factory=faults)
     camera.connect()
-    camera.inject_worker_fault("capture", "error", code=-110, count=2)
+    faults.inject("capture", "error", code=-110, count=2)
     start_s = clock.now_s()
     frame = camera.capture()
     assert_served(frame.raw, feeder)
@@ -621,7 +631,7 @@ def test_library_errors_are_retried_on_the_clock_or_reconnected(
     assert frame.time_s == start_s + 30.0 + 1.5
     assert frame.metadata["attempts"] == 3 and camera.stats.busy_retries == 2
 
-    camera.inject_worker_fault("capture", "error", code=-110, count=6)
+    faults.inject("capture", "error", code=-110, count=6)
     with pytest.raises(CameraBusyError) as busy:
         camera.capture()
     assert busy.value.code == -110 and camera.stats.busy_retries == 2 + 5
@@ -629,16 +639,17 @@ def test_library_errors_are_retried_on_the_clock_or_reconnected(
     assert_served(camera.capture().raw, feeder)
     assert camera.stats.sessions_opened == 2
 
-    camera.inject_worker_fault("capture", "error", code=-10)
+    faults.inject("capture", "error", code=-10)
     assert_served(camera.capture().raw, feeder)
     assert camera.stats.timeout_retries == 1
-    camera.inject_worker_fault("capture", "error", code=-10, count=2)
+    faults.inject("capture", "error", code=-10, count=2)
     with pytest.raises(CameraTimeoutError) as timeout:
         camera.capture()
     assert timeout.value.code == -10 and not isinstance(timeout.value, CameraWatchdogError)
 
-    camera.inject_worker_fault("open", "error", code=-53, count=2)  # reconnects 3rd session
-    camera.inject_worker_fault("capture", "error", code=-52)
+    camera.connect()  # reopen the session the timeout dropped, so the faults hit the next one
+    faults.inject("open", "error", code=-53, count=2)  # reconnects 3rd session
+    faults.inject("capture", "error", code=-52)
     with pytest.raises(CameraDisconnectedError) as gone:
         camera.capture()
     assert gone.value.code == -52 and camera.stats.disconnects == 1
@@ -648,3 +659,19 @@ def test_library_errors_are_retried_on_the_clock_or_reconnected(
     assert frame.time_s == start_s + 3.0 + 10.0
     assert camera.stats.open_failures == 2 and camera.stats.sessions_opened == 4
     assert camera.stats.workers_started == 1  # library errors never cost the worker
+
+
+def test_production_workers_serve_only_camera_operations() -> None:
+    served = set(WorkerSession(gp=None).handlers())
+    assert served == {
+        "autodetect",
+        "open",
+        "close",
+        "get_widget",
+        "set_widget",
+        "capture",
+        "preview",
+    }
+    with pytest.raises(ValueError, match="unknown worker operation 'fault'"):
+        WorkerSession(gp=None).handle("fault", {})
+    assert not hasattr(NikonCamera, "inject_worker_fault")

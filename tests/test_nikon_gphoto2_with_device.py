@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from drivers.camera import CameraSettings
-from drivers.nikon_gphoto2 import (
+from drivers.nikon import (
     D7100_MODEL,
     NikonCamera,
     detect_cameras,

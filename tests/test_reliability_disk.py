@@ -28,8 +28,7 @@ import pytest
 from labctl.lab import load_lab
 from labctl.plan import frame_bytes_estimate
 from labctl.protocol import load_protocol
-from labctl.store import DEFAULT_RESERVE_BYTES, estimate_run_bytes
-from labctl.store_reader import open_run
+from labctl.store import DEFAULT_RESERVE_BYTES, estimate_run_bytes, open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")

@@ -25,7 +25,7 @@ import pytest
 from labctl.cli import main
 from labctl.errors import InvalidFileError
 from labctl.lab import load_lab
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")

@@ -28,7 +28,7 @@ from typing import Any
 
 import pytest
 
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")

@@ -32,7 +32,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-2.68um.toml")

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from labctl.cli import main
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-2.68um.toml")

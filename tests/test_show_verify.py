@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 from labctl.cli import main
-from labctl.store_reader import open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -22,16 +22,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import labctl
-import labctl.store as store
 from drivers.camera import CameraIdentity
 from drivers.stage import StageIdentity
-from labctl import store_h5tune
 from labctl.store import (
     DiskSpaceError,
     DrumGeometry,
     Quality,
     RunFileError,
     RunWriter,
+    _writer,
     check_disk_space,
     collect_provenance,
     estimate_run_bytes,
@@ -40,8 +39,9 @@ from labctl.store import (
     read_journal,
     software_versions,
 )
-from labctl.store_h5tune import file_sizes
-from labctl.store_journal import JournalWriter, decode_line, encode_line
+from labctl.store import _h5tune as store_h5tune
+from labctl.store._h5tune import file_sizes
+from labctl.store._journal import JournalWriter, decode_line, encode_line
 
 ND = 4
 PROTOCOL = 'name = "silica 2.06 um"\n[[avalanche]]\ntheta_start_deg = 32.0\n'
@@ -581,7 +581,7 @@ def test_full_disk_is_seen_before_the_frame_is_written(small_tmpfs: Path) -> Non
 def test_full_disk_hit_inside_hdf5_is_recovered_with_the_reserve(
     small_tmpfs: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(store, "_free_bytes", lambda path: 2**60)  # skip the early check
+    monkeypatch.setattr(_writer, "free_bytes", lambda path: 2**60)  # skip the early check
     w = RunWriter("enospc", small_tmpfs, PROTOCOL, _provenance(), ND, reserve_bytes=1 << 20)
     acked, exc = _record_until_disk_full(w, 300_000)
     assert acked >= 5 and "disk full while recording frame" in str(exc)
@@ -625,7 +625,7 @@ def test_stop_signal_during_record_is_delivered_after_the_commit(
 
 def test_versions_come_from_metadata_without_importing_hardware_libraries() -> None:
     code = (
-        "import sys, json; from labctl.store_provenance import software_versions; "
+        "import sys, json; from labctl.store import software_versions; "
         "v = software_versions(); print(json.dumps([v, 'pipython' in sys.modules]))"
     )
     out = subprocess.run(

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from labctl.cli import main
-from labctl.store_reader import open_run
+from labctl.store import open_run
 from simulators.vcamera import vcamera_unavailable_reason
 
 ROOT = Path(__file__).resolve().parents[1]

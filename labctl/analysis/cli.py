@@ -27,8 +27,7 @@ from labctl.analysis.runs import (
     combine,
     read_protocol,
 )
-from labctl.store_layout import RunFileError
-from labctl.store_reader import open_run
+from labctl.store import RunFileError, open_run
 
 MATPLOTLIB_MISSING = (
     "labctl analyze --figures needs matplotlib, which is not installed: "

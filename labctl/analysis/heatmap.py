@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
-from labctl.store_reader import Avalanche
+from labctl.store import Avalanche
 
 FloatArray = NDArray[np.float64]
 
@@ -329,7 +329,7 @@ def heat_map(
     ``t_from_s`` the window start (s since the tilt ended); ``drum_diameter_um`` and
     ``bead_diameter_um`` from the protocol, µm; ``drums`` which drums (0-based; all by
     default). Raises ``ValueError`` with fewer than two frames and
-    :class:`~labctl.store_layout.RunFileError` when a frame cannot be read.
+    :class:`~labctl.store.RunFileError` when a frame cannot be read.
     """
     if av.n_frames < 2:
         raise ValueError(f"{av.name}: a heat map needs at least two frames")

@@ -52,8 +52,7 @@ from labctl.analysis.heatmap import HeatMap, heat_map
 from labctl.analysis.onset import AvalancheOnsets, OnsetFit, avalanche_onsets
 from labctl.errors import UserError
 from labctl.protocol import Protocol, pile_model, validate_data
-from labctl.store_layout import Quality
-from labctl.store_reader import Avalanche, RunFile, open_run
+from labctl.store import Avalanche, Quality, RunFile, open_run
 
 FloatArray = NDArray[np.float64]
 

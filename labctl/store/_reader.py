@@ -1,7 +1,7 @@
 """Reading run files: :func:`open_run` gives typed, committed-only views of a run.
 
 Anything that is not a readable labctl run file — missing, truncated, damaged, locked by a
-live writer, some other HDF5 file — raises :class:`~labctl.store_layout.RunFileError` with a
+live writer, some other HDF5 file — raises :class:`~labctl.store._layout.RunFileError` with a
 message that starts with the file's path; h5py's own exceptions never escape.
 
 Only committed rows are read (each group's ``@n_committed``), so a file whose writer was
@@ -26,8 +26,8 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from labctl.store_journal import Journal, read_journal
-from labctl.store_layout import (
+from labctl.store._journal import Journal, read_journal
+from labctl.store._layout import (
     ALL_STATUSES,
     EVENTS,
     FORMAT_VERSION,

@@ -1,101 +1,19 @@
-"""Run files: one crash-safe HDF5 file per run, readable by plain h5py and by labctl.
-
-A run is written to ``DIR/<run-id>.h5``; its side folder ``DIR/<run-id>/`` holds the
-journal ``journal.jsonl`` (a second, plain-text record of every θ row, see
-:mod:`labctl.store_journal`) and, while the run is open, a disk-space reserve.
-Why the file is made this way is recorded in ``docs/decisions/0001-run-file-crash-safety.md``.
-
-Writing (used by the engine)::
-
-    with RunWriter(run_id, out_dir, protocol_text, provenance, n_drums) as run:
-        run.begin_avalanche(theta_start_deg, start_time_utc, drum_geometry, roll)
-        run.log_stage(time_s, position_deg)            # durable with the next commit
-        ack = run.record(time_s, raw, theta_deg, sigma_deg, quality,
-                         theta_true_deg=None, stage_deg=None, seq=None)
-        run.event(time_s, step, message)               # durable on return
-        run.end_avalanche()
-        run.close("completed", "")                     # or "aborted" / "failed"
-
-Reading (``labctl show``, analysis)::
-
-    with open_run(path) as run:                         # RunFileError if unreadable
-        run.status, run.reason, run.protocol_text, run.stage_identity, run.camera_identity
-        av = run.avalanches[0]                          # Avalanche: committed rows only
-        av.time_s, av.theta_deg, av.sigma_deg, av.quality, av.theta_true_deg, av.frame(0)
-        run.summary_dict()                              # JSON-ready, for ``--json``
-        run.verify()                                    # frame CRCs, journal agreement
-
-Crash recovery: a run whose writer died reads as status ``"running"`` with every committed
-row; ``mark_failed(path, reason, keep_original=True)`` (explicit, never automatic) rebuilds
-it into a fresh file closed as ``"failed"`` with a reason, and keeps the crashed original in
-the side folder. Disk space: :func:`estimate_run_bytes`, :func:`check_disk_space`; a full
-disk during a run raises :class:`DiskSpaceError` after the file is closed consistently.
-Provenance: :func:`collect_provenance`. Quality codes (:class:`Quality`): 0 ok,
-1 suspension, 2 out_of_frame, 3 poor_fit, 4 missing.
-
-Crash safety. ``record`` returns only after the frame and its θ are on disk: the journal line
-is appended and fsynced, the HDF5 data is flushed and fsynced, then the committed-row
-counters are advanced, flushed and fsynced. Readers read only committed rows, so a row torn
-by a kill is never seen. The file uses HDF5's earliest format (no superblock status flags),
-so after a SIGKILL it opens with plain ``h5py.File(path, "r")``, without ``h5clear``.
-While the writer runs, HDF5's file lock keeps other processes out; read the journal for
-live progress. Ctrl-C and SIGTERM during a write are held back until it is committed.
-
-Layout (``n`` frames, ``m`` stage samples, ``D`` drums; every time in seconds, every angle
-in degrees, pixels of the raw frame)::
-
-    /                     NXroot  @default="avalanche_01" @status @reason @labctl_version
-                          @run_id @n_drums @n_avalanches @start_time @end_time @file_name
-                          @file_time @creator @creator_version @HDF5_Version @h5py_version
-                          @labctl_run_format @simulated @recovery @hdf5_structure
-    /protocol             string: the protocol text as run (@sha256)
-    /provenance           NXcollection: json (the whole provenance dict), versions/, stage/,
-                          camera/ (attributes), lab_file_text, host, seed, command_line ...
-    /events               NXcollection @n_committed: time_s (run clock), utc, avalanche
-                          (0 = between avalanches), step, message
-    /avalanche_NN         NXentry @default="theta" @theta_start_deg @start_time @end_time
-                          @n_committed; title, start_time (NeXus fields)
-      theta/              NXdata @signal="drum_01" @auxiliary_signals=[drum_02 ...]
-                          @axes=["time_s"]: time_s (n,) since the tilt ended,
-                          theta_deg (n,D) NaN where unmeasurable, sigma_deg (n,D),
-                          quality (n,D) enum uint8 (see Quality), drum_KK (n,) and
-                          drum_KK_errors (n,) per drum for viewers
-      theta_map/          NXdata @signal="theta_deg" @axes=["time_s","drum"] (hard links)
-      frames/             NXcollection: data (n,) vlen uint8 = the camera's bytes,
-                          time_s (hard link), seq, size_bytes, crc32, stage_deg (n,)
-      stage/              NXcollection @n_committed: time_s (m,), position_deg (m,),
-                          drum_centre_x_px, drum_centre_y_px, drum_radius_px,
-                          roll_offset_deg (D,)
-      simulation/         theta_true_deg (n,D) — simulated runs (seed in the provenance)
-
-Datasets grow by one row per record; a file that crashed may hold one uncommitted row beyond
-``@n_committed`` (NaN-filled or partly written); :func:`mark_failed` rebuilds the run without
-it. All structure (groups, datasets, attributes) of an avalanche is created, and committed,
-in ``begin_avalanche``; recording only appends rows and updates values in place, and the
-group and chunk indexes are sized at creation (:mod:`labctl.store_h5tune`) so they do not
-split, so a kill in the middle of a flush cannot detach anything already committed.
-The writer is not thread-safe: one thread (the engine's) owns a ``RunWriter``.
-"""
+"""The run-file writer, :class:`RunWriter` (layout and guarantees: :mod:`labctl.store`)."""
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import math
 import os
-import shutil
-import signal
-import threading
 import time
 import zlib
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager, suppress
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import suppress
 from dataclasses import dataclass
 from datetime import datetime
-from functools import partial
 from pathlib import Path
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any, Self, TypeVar
 
 import h5py
@@ -104,9 +22,20 @@ from h5py import h5f, h5p, h5s, h5t
 from numpy.typing import ArrayLike, NDArray
 
 from labctl import __version__
-from labctl.store_h5tune import sized_fcpl, tuning_text
-from labctl.store_journal import Journal, JournalWriter, encode_line, read_journal
-from labctl.store_layout import (
+from labctl.store._disk import (
+    DEFAULT_RESERVE_BYTES,
+    DISK_FULL_ERRNOS,
+    RECORD_MARGIN_BYTES,
+    check_disk_space,
+    free_bytes,
+    fsync_dir,
+    fsync_path,
+    is_disk_full,
+    make_reserve,
+)
+from labctl.store._h5tune import sized_fcpl, tuning_text
+from labctl.store._journal import JournalWriter
+from labctl.store._layout import (
     EVENTS,
     FINAL_STATUSES,
     FORMAT_VERSION,
@@ -138,36 +67,8 @@ from labctl.store_layout import (
     to_utc_iso,
     utc_now_iso,
 )
-from labctl.store_provenance import collect_provenance, complete_provenance, software_versions
-from labctl.store_reader import (
-    Avalanche,
-    Event,
-    IntegrityReport,
-    RunFile,
-    open_run,
-)
-
-__all__ = [
-    "Avalanche",
-    "DiskSpaceError",
-    "DrumGeometry",
-    "Event",
-    "IntegrityReport",
-    "Journal",
-    "Quality",
-    "RunFile",
-    "RunFileError",
-    "RunStatus",
-    "RunWriter",
-    "WriterStats",
-    "check_disk_space",
-    "collect_provenance",
-    "estimate_run_bytes",
-    "mark_failed",
-    "open_run",
-    "read_journal",
-    "software_versions",
-]
+from labctl.store._provenance import complete_provenance
+from labctl.store._signals import stop_signals_held
 
 _T = TypeVar("_T")
 
@@ -180,124 +81,9 @@ _ROWS_1D = 256
 _ROWS_2D = 128
 _FRAMES_PER_CHUNK = 256
 """Rows per chunk. Small chunks keep the bytes rewritten per record low (each flush writes
-every touched chunk whole); with 256 chunks per index node (:mod:`labctl.store_h5tune`) an
+every touched chunk whole); with 256 chunks per index node (:mod:`labctl.store._h5tune`) an
 avalanche holds 32,768 frames before any chunk index would split."""
-_RECORD_MARGIN_BYTES = 256 * 1024
-"""Free space required beyond a frame's size before it is written (metadata, journal)."""
-DEFAULT_RESERVE_BYTES = 16 * 1024 * 1024
-"""Disk kept back while recording, released to close the file cleanly if the disk fills."""
-_DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
-_DISK_FULL_TEXT = (
-    "errno = 28",
-    "errno = 122",
-    "errno = 27",
-    "No space left",
-    "Disk quota",
-    "File too large",
-)
-
 _THETA_SIGN = "θ > 0: free surface rising towards the right of the image, as the camera sees it"
-
-
-# -- disk space -----------------------------------------------------------------------
-
-
-def estimate_run_bytes(
-    n_frames: int,
-    frame_bytes: int,
-    n_drums: int,
-    *,
-    n_avalanches: int = 1,
-    n_stage_samples: int = 0,
-    protocol_bytes: int = 64 * 1024,
-) -> int:
-    """Bytes on disk for a planned run (HDF5 file plus journal), an upper estimate.
-
-    ``frame_bytes`` is the expected (or, to be safe, the largest) frame size. Per frame: the
-    bytes themselves, 96 B of heap bookkeeping, 41 B per drum (θ, σ, truth, quality and the
-    per-drum viewer copies), 60 B of time, seq, size, CRC and stage, and a journal line of
-    200 + 16 B per drum. Per avalanche: object headers, first chunks and chunk indexes,
-    150 KiB + 25 KiB per drum (measured: 172 KiB for 1 drum, 442 KiB for 12). Per stage
-    sample 16 B plus an 80 B journal line. Fixed: 256 KiB plus the protocol. All times
-    1.05. The disk reserve (:data:`DEFAULT_RESERVE_BYTES`) is not included.
-    """
-    if n_frames < 0 or frame_bytes < 0 or n_drums < 1 or n_avalanches < 0:
-        raise ValueError("frames, frame size and avalanches must be >= 0, drums >= 1")
-    per_frame = frame_bytes + 96 + 41 * n_drums + 60 + (200 + 16 * n_drums)
-    per_avalanche = 150 * 1024 + 25 * 1024 * n_drums
-    per_stage = 16 + 80
-    fixed = 256 * 1024 + protocol_bytes
-    total = n_frames * per_frame + n_avalanches * per_avalanche + n_stage_samples * per_stage
-    return math.ceil((fixed + total) * 1.05)
-
-
-def _free_bytes(path: Path) -> int:
-    """Bytes available to this user on the filesystem holding ``path``."""
-    return int(shutil.disk_usage(path).free)
-
-
-def check_disk_space(out_dir: str | os.PathLike[str], needed_bytes: int) -> int:
-    """Raise :class:`DiskSpaceError` unless ``out_dir`` can hold ``needed_bytes`` more.
-
-    Returns the free bytes found. ``out_dir`` (or its nearest existing parent) is where the
-    filesystem is measured.
-    """
-    p = Path(out_dir)
-    probe = p
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    free = _free_bytes(probe)
-    if free < needed_bytes:
-        raise DiskSpaceError(
-            f"{p}: the planned run needs {needed_bytes / 1e9:.3f} GB but only "
-            f"{free / 1e9:.3f} GB are free; free space or choose another output folder"
-        )
-    return free
-
-
-def _is_disk_full(exc: BaseException) -> bool:
-    seen: set[int] = set()
-    cur: BaseException | None = exc
-    while cur is not None and id(cur) not in seen:
-        seen.add(id(cur))
-        if isinstance(cur, OSError) and cur.errno in _DISK_FULL_ERRNOS:
-            return True
-        text = str(cur)
-        if any(t in text for t in _DISK_FULL_TEXT):
-            return True
-        cur = cur.__cause__ or cur.__context__
-    return False
-
-
-# -- small helpers --------------------------------------------------------------------
-
-
-_HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-@contextmanager
-def _stop_signals_held() -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) and SIGTERM back until the block is done, then deliver them to
-    the handlers that were installed (the operator's stop arrives between writes).
-
-    Only in the main thread (the only one where Python handles signals); elsewhere a no-op.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list[int] = []
-
-    def hold(signum: int, frame: FrameType | None) -> None:
-        pending.append(signum)
-
-    previous = {sig: signal.signal(sig, hold) for sig in _HELD_SIGNALS}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        for signum in dict.fromkeys(pending):
-            signal.raise_signal(signum)
 
 
 def _structure_note() -> str:
@@ -309,7 +95,7 @@ def _create_h5(path: Path) -> Any:
     """Create ``path`` (must not exist) as a run file: HDF5's earliest format (superblock
     without status flags, so a crashed file opens with plain h5py), features capped at
     HDF5 1.10 for older readers (h5wasm, MATLAB), structures sized by
-    :func:`labctl.store_h5tune.sized_fcpl`, strong close, explicit chunk cache."""
+    :func:`labctl.store._h5tune.sized_fcpl`, strong close, explicit chunk cache."""
     fcpl, _ = sized_fcpl()
     fapl = h5p.create(h5p.FILE_ACCESS)
     fapl.set_fclose_degree(h5f.CLOSE_STRONG)
@@ -317,39 +103,6 @@ def _create_h5(path: Path) -> Any:
     fapl.set_cache(0, 521, _CHUNK_CACHE_BYTES, 0.75)
     fid = h5f.create(os.fsencode(path), h5f.ACC_EXCL, fapl=fapl, fcpl=fcpl)
     return h5py.File(fid)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _make_reserve(path: Path, nbytes: int) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-    try:
-        try:
-            os.posix_fallocate(fd, 0, nbytes)
-        except OSError as exc:
-            if exc.errno in _DISK_FULL_ERRNOS:
-                raise
-            block = b"\0" * (1 << 20)
-            left = nbytes
-            while left > 0:
-                left -= os.write(fd, block[: min(left, len(block))])
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _str_array(values: Sequence[str]) -> NDArray[Any]:
@@ -456,7 +209,7 @@ class RunWriter:
 
     ``run_id`` names ``out_dir/<run_id>.h5`` and the side folder ``out_dir/<run_id>/``;
     neither may exist yet (``RunFileError``). ``provenance`` is the dictionary of
-    :func:`labctl.store_provenance.collect_provenance`; missing standard keys are filled in.
+    :func:`labctl.store._provenance.collect_provenance`; missing standard keys are filled in.
     ``expected_bytes`` (e.g. from :func:`estimate_run_bytes`) is checked against the free
     space first. ``reserve_bytes`` of disk are held in the side folder while recording and
     released if the disk fills, so the file can still be closed cleanly.
@@ -551,7 +304,7 @@ class RunWriter:
             self.run_dir.mkdir()
             created.append(self.run_dir)
             if reserve_bytes:
-                _make_reserve(self._reserve_path, reserve_bytes)
+                make_reserve(self._reserve_path, reserve_bytes)
                 created.append(self._reserve_path)
             self._journal = JournalWriter(self.journal_path, fsync=durable)
             created.append(self.journal_path)
@@ -563,11 +316,11 @@ class RunWriter:
             self._write_root(protocol_text, start_time or utc_now_iso())
             self._f.flush()
             os.fsync(self._fd)
-            _fsync_dir(self.run_dir)
-            _fsync_dir(self.out_dir)
+            fsync_dir(self.run_dir)
+            fsync_dir(self.out_dir)
         except BaseException as exc:
             self._undo_create(created)
-            if isinstance(exc, OSError) and exc.errno in _DISK_FULL_ERRNOS:
+            if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
                 raise DiskSpaceError(
                     f"{self.path}: the disk is full ({exc.strerror}); nothing was recorded"
                 ) from exc
@@ -840,8 +593,8 @@ class RunWriter:
         seq_value = self._frames_total if seq is None else int(seq)
         size = int(frame.size)
         crc = zlib.crc32(frame.data)
-        free_needed = size + _RECORD_MARGIN_BYTES
-        free = _free_bytes(self.out_dir)
+        free_needed = size + RECORD_MARGIN_BYTES
+        free = free_bytes(self.out_dir)
         if free < free_needed:
             self._disk_full_before_write(free, free_needed)
 
@@ -976,7 +729,7 @@ class RunWriter:
         return np.ascontiguousarray(a, dtype=np.uint8)
 
     def _guarded(self, what: str, action: Callable[[], _T]) -> _T:
-        with _stop_signals_held():
+        with stop_signals_held():
             try:
                 return action()
             except Exception as exc:
@@ -1183,17 +936,17 @@ class RunWriter:
 
     def _finish(self, status: RunStatus, reason: str, end_iso: str | None = None) -> None:
         end_iso = utc_now_iso() if end_iso is None else end_iso
-        self._journal.add(_close_fields(status, reason, end_iso))
+        self._journal.add(close_fields(status, reason, end_iso))
         a = self._f.attrs
         a.modify("status", status)
         a.modify("reason", reason)
         a.modify("end_time", end_iso)
         self._commit()
         self._f.close()
-        _fsync_path(self.path)
+        fsync_path(self.path)
         self._journal.close()
         self._release_reserve()
-        _fsync_dir(self.run_dir)
+        fsync_dir(self.run_dir)
         self._status = status
         self._state = "closed"
 
@@ -1210,7 +963,7 @@ class RunWriter:
         raise DiskSpaceError(self._failure_message(reason, closed))
 
     def _fail(self, what: str, exc: Exception) -> RunFileError:
-        disk_full = _is_disk_full(exc)
+        disk_full = is_disk_full(exc)
         if disk_full:
             reason = f"disk full while {what}"
         else:
@@ -1282,12 +1035,12 @@ class RunWriter:
         try:
             self._f.close()
             if ok:
-                _fsync_path(self.path)
+                fsync_path(self.path)
         except Exception:
             ok = False
         try:
             if ok:
-                self._journal.add(_close_fields("failed", reason, utc_now_iso()))
+                self._journal.add(close_fields("failed", reason, utc_now_iso()))
                 self._journal.commit()
         except Exception:
             self._journal.discard_pending()
@@ -1299,135 +1052,5 @@ class RunWriter:
 # -- recovery ---------------------------------------------------------------------------
 
 
-def _close_fields(status: RunStatus, reason: str, end_iso: str) -> dict[str, Any]:
+def close_fields(status: RunStatus, reason: str, end_iso: str) -> dict[str, Any]:
     return {"k": "close", "status": status, "reason": reason, "end_time": end_iso}
-
-
-def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
-    """Write the committed content of ``src`` into a fresh run file in ``work_dir``, through
-    the same writer (so the layout is identical), closed as ``"failed"``."""
-    w = RunWriter.__new__(RunWriter)
-    w._open(
-        src.run_id,
-        work_dir,
-        src.protocol_text,
-        dict(src.provenance),
-        src.n_drums,
-        expected_bytes=None,
-        reserve_bytes=0,
-        durable=False,
-        start_time=src.start_time,
-    )
-    for av in src.avalanches:
-        w.begin_avalanche(av.theta_start_deg, av.start_time, av.drum_geometry, av.roll_offset_deg)
-        for t, pos in zip(av.stage_time_s, av.stage_position_deg, strict=True):
-            w.log_stage(float(t), float(pos))
-        truth = av.theta_true_deg
-        for i in range(av.n_frames):
-            stage = float(av.stage_deg[i])
-            w.record(
-                float(av.time_s[i]),
-                av.frame(i),
-                av.theta_deg[i],
-                av.sigma_deg[i],
-                av.quality[i],
-                theta_true_deg=None if truth is None else truth[i],
-                stage_deg=None if math.isnan(stage) else stage,
-                seq=int(av.seq[i]),
-            )
-        current = w._av
-        assert current is not None
-        w._guarded("ending an avalanche", partial(w._end_avalanche, current, av.end_time))
-
-    def events() -> None:
-        for e in src.events:
-            w._append_event(e.time_s, e.step, e.message, e.avalanche, e.utc)
-        w._append_event(math.nan, "recovery", note, 0)
-        w._f.attrs.modify("recovery", note)
-
-    w._guarded("copying the events", events)
-    w._guarded("closing the run", lambda: w._finish("failed", reason, src.end_time))
-    return w.path
-
-
-def mark_failed(
-    path: str | os.PathLike[str], reason: str, *, keep_original: bool = True
-) -> Path | None:
-    """Close a crashed run (status ``"running"``, writer gone) as ``"failed"``; explicit,
-    never automatic.
-
-    A crashed file is not written to again (HDF5 may have left new, uncommitted objects
-    beyond the last flushed end of the file, which a write would trip over or overwrite).
-    Instead its committed rows — frames, θ, stage log, events, calibration, provenance — are
-    copied into a fresh file through the normal writer, with ``status="failed"``, this
-    ``reason``, a ``recovery`` event and root ``@recovery`` note. The fresh file takes the
-    run file's name; the crashed original moves to ``DIR/<run-id>/crashed-<UTC>.h5``
-    (returned) or, with ``keep_original=False``, is deleted. The journal gets a ``close``
-    line and the disk reserve is released.
-
-    Every committed frame is checked against its CRC-32, and every row against the journal,
-    before anything is copied; a failed check raises and leaves the file untouched. Should
-    the process die between the two final renames, the rebuilt file is in
-    ``DIR/<run-id>/recovery/`` and the original in ``DIR/<run-id>/crashed-*.h5``.
-
-    Raises :class:`RunFileError` if the file is not a crashed run (any other status), is
-    still open by a live writer or fails its checks, :class:`DiskSpaceError` if the folder
-    cannot hold the copy.
-    """
-    p = Path(path)
-    if not isinstance(reason, str) or not reason:
-        raise ValueError("give the reason the run failed (a non-empty string)")
-    run_dir = run_dir_path(p)
-    work = run_dir / "recovery"
-    stamp = utc_now_iso().replace(":", "").replace("-", "")[:15]
-    crashed = run_dir / f"crashed-{stamp}Z.h5"
-    with open_run(p) as src:
-        if src.status != "running":
-            raise RunFileError(
-                f"{p}: status is {src.status!r}; only a crashed run (status 'running') "
-                "can be marked failed"
-            )
-        report = src.verify()
-        if not report.ok:
-            raise RunFileError(
-                f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
-                f"journal mismatches {list(report.journal_mismatches)[:5]}); not rebuilt, the "
-                "file is left as it is"
-            )
-        check_disk_space(p.parent, p.stat().st_size + 4 * _RECORD_MARGIN_BYTES)
-        frames = src.n_frames
-        kept = (
-            f"kept {frames} committed frames in {len(src.avalanches)} avalanches and "
-            f"{len(src.events)} events"
-        )
-        where = f"the crashed file is kept as {run_dir.name}/{crashed.name}"
-        note = f"rebuilt after a crash on {utc_now_iso()}: {reason}; {kept}; " + (
-            where if keep_original else "the crashed file was deleted"
-        )
-        if work.exists():
-            shutil.rmtree(work)  # scratch left by an interrupted earlier attempt
-        work.mkdir(parents=True)
-        try:
-            rebuilt = _rebuild(src, work, reason, note)
-        except RunFileError as exc:
-            raise RunFileError(f"{p}: recovery failed: {exc}") from exc
-    os.replace(p, crashed)
-    os.replace(rebuilt, p)
-    _fsync_dir(run_dir)
-    _fsync_dir(p.parent)
-    shutil.rmtree(work)
-    journal = run_dir / JOURNAL_NAME
-    if journal.exists():
-        fd = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
-        try:
-            # Start on a fresh line in case the crash tore the last one.
-            os.write(fd, b"\n" + encode_line(_close_fields("failed", reason, utc_now_iso())))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    with suppress(FileNotFoundError):
-        (run_dir / RESERVE_NAME).unlink()
-    if keep_original:
-        return crashed
-    crashed.unlink()
-    return None

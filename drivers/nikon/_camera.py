@@ -1,63 +1,15 @@
-"""The Nikon D7100 backend on python-gphoto2, with the gphoto2 session in a watched process.
-
-Everything that touches libgphoto2 runs in one **worker process** (``multiprocessing``,
-spawn context) that owns the ``gp.Camera``. The parent, :class:`NikonCamera`, sends one
-request at a time through a pipe and waits for the answer with a per-call watchdog
-(:class:`WatchdogTimeouts`). A call that does not return in time, or a worker that dies (a
-segfault in the library, an abort), costs one :class:`CameraTimeoutError` or
-:class:`CameraDisconnectedError`; the worker is killed and the *next* call starts a fresh one
-and reconnects. Because of this the parent never imports :mod:`gphoto2`.
-
-What the backend does for a long acquisition (reference: the gphoto2 camera spec, §2–§3):
-
-* **Selection** by model (``accept_models``) and optionally serial number, never by port
-  (the USB address changes on every replug). The vusb virtual camera identifies itself as
-  ``"Nikon DSC D750"``; it is accepted only when listed in ``accept_models``.
-* **Configuration** of ISO, shutter speed, f-number, image quality and capture target. A
-  requested value is matched against the widget's own choices (within 3 %, see
-  :data:`CHOICE_REL_TOL`) and the *choice string* is sent, so an out-of-list value is never
-  written. ISO, shutter speed and f-number are read back through the raw ``other/<hex>``
-  widgets (500f, 500d, 5007): python-gphoto2 2.6.4 crashes when the named radio widget holds
-  a value outside its choices, and the raw widget reads such a state safely.
-* **Capture** to the camera's internal RAM (by default): drain pending events, ``capture()``,
-  download with the ``CameraFile`` kept alive until the bytes are copied, delete, decode.
-* **Retries** inside one call: busy (-110) with back-off through the injected clock, timeout
-  (-10) once, a plain -1 once and then once more on a fresh session, a JPEG that does not
-  decode (or -102) up to ``corrupt_retries`` times. Storage full, unsupported and
-  configuration errors are raised at once.
-* **Reconnection**: a disconnect (library code, dead or hung worker) is raised to the
-  caller; the next call exits and drops the old ``gp.Camera``, creates a new one (never
-  ``init()`` twice on one object: it crashes the virtual camera), retries with back-off until
-  ``connect_timeout_s`` of clock time has passed, and re-applies every setting.
-* **Session recycling**: ``session_capture_limit`` opens a fresh ``gp.Camera`` every *N*
-  captures (the virtual camera allows 26 captures per load of its driver; ``None`` for the
-  real body), and ``worker_max_age_s`` restarts the worker process now and then against slow
-  leaks in the library.
-
-Times are seconds; ``Frame.time_s`` is the injected clock's time at the trigger. Waits that
-belong to the retry logic go through the clock; the watchdog measures real seconds, because
-the calls it watches are real library calls.
-"""
+"""The parent side of the Nikon backend: :class:`NikonCamera`, its watchdog times, retry
+policy, statistics and events (what it does for a long acquisition: :mod:`drivers.nikon`)."""
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import logging
 import math
-import multiprocessing
-import os
-import posixpath
-import re
-import signal
 import threading
-import time
 import weakref
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from multiprocessing.connection import Connection, wait
-from multiprocessing.context import SpawnContext, SpawnProcess
 from typing import Any, Final, Literal, Protocol
 
 from drivers.camera import Camera, CameraIdentity, CameraSettings, Frame, decode_image
@@ -66,588 +18,27 @@ from drivers.errors import (
     CameraConfigError,
     CameraDisconnectedError,
     CameraError,
-    CameraStorageFullError,
     CameraTimeoutError,
     CameraUnsupportedError,
 )
+from drivers.nikon._choices import (
+    SETTING_FIELDS,
+    SETTINGS,
+    Setting,
+    nearest_choice,
+    same_value,
+    setting_spec,
+    value_of,
+)
+from drivers.nikon._errors import CameraWatchdogError, CameraWorkerDiedError, camera_error
+from drivers.nikon._ipc import Worker, WorkerFactory, WorkerGoneError, WorkerHungError
 from labctl.clock import Clock, WallClock
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("drivers.nikon")
+
 
 D7100_MODEL: Final = "Nikon DSC D7100"
 """The name libgphoto2's abilities list and ``autodetect()`` give the D7100."""
-
-CHOICE_REL_TOL: Final = 0.03
-"""Relative tolerance for matching a requested number to a widget choice.
-
-Neighbouring stops of ISO, shutter speed and f-number differ by at least 10 % (third
-stops), so 3 % picks the intended choice and never its neighbour, while absorbing the
-rounding of choice strings (``1/3 s`` is shown as ``0.3333s``).
-"""
-
-SHUTTER_ABS_TOL_S: Final = 5e-5
-"""Absolute tolerance for shutter times: half the last digit of libgphoto2's ``%.4fs``."""
-
-GP_ERROR_BAD_PARAMETERS: Final = -2
-GP_ERROR_MODEL_NOT_FOUND: Final = -105
-
-ErrorClass = Literal[
-    "transient",
-    "reconnect",
-    "disconnect",
-    "environment",
-    "ambiguous",
-    "storage",
-    "operation",
-    "programming",
-    "unsupported",
-    "cancelled",
-    "fatal",
-    "corrupt",
-    "unknown",
-]
-
-GP_ERRORS: Final[Mapping[int, tuple[str, ErrorClass]]] = {
-    -110: ("GP_ERROR_CAMERA_BUSY", "transient"),
-    -10: ("GP_ERROR_TIMEOUT", "transient"),
-    -7: ("GP_ERROR_IO", "reconnect"),
-    -34: ("GP_ERROR_IO_READ", "reconnect"),
-    -35: ("GP_ERROR_IO_WRITE", "reconnect"),
-    -37: ("GP_ERROR_IO_UPDATE", "reconnect"),
-    -51: ("GP_ERROR_IO_USB_CLEAR_HALT", "reconnect"),
-    -52: ("GP_ERROR_IO_USB_FIND", "disconnect"),
-    -105: ("GP_ERROR_MODEL_NOT_FOUND", "disconnect"),
-    -53: ("GP_ERROR_IO_USB_CLAIM", "environment"),
-    -60: ("GP_ERROR_IO_LOCK", "environment"),
-    -1: ("GP_ERROR", "ambiguous"),
-    -3: ("GP_ERROR_NO_MEMORY", "storage"),
-    -115: ("GP_ERROR_NO_SPACE", "storage"),
-    -113: ("GP_ERROR_CAMERA_ERROR", "operation"),
-    -108: ("GP_ERROR_FILE_NOT_FOUND", "operation"),
-    -107: ("GP_ERROR_DIRECTORY_NOT_FOUND", "operation"),
-    -2: ("GP_ERROR_BAD_PARAMETERS", "programming"),
-    -6: ("GP_ERROR_NOT_SUPPORTED", "unsupported"),
-    -112: ("GP_ERROR_CANCEL", "cancelled"),
-    -4: ("GP_ERROR_LIBRARY", "fatal"),
-    -5: ("GP_ERROR_UNKNOWN_PORT", "fatal"),
-    -31: ("GP_ERROR_IO_INIT", "fatal"),
-    -102: ("GP_ERROR_CORRUPTED_DATA", "corrupt"),
-}
-"""libgphoto2 result codes a long acquisition must handle, with their class (spec §3.2)."""
-
-_HINTS: Final[Mapping[ErrorClass, str]] = {
-    "environment": (
-        "another program holds the camera: on desktop Linux usually gvfs (run "
-        "'gio mount -s gphoto2' and stop gvfs-gphoto2-volume-monitor), or another gphoto2 "
-        "user (Darktable, Entangle, a stray script)"
-    ),
-    "fatal": (
-        "libgphoto2 could not load its drivers: the python-gphoto2 installation or the "
-        "IOLIBS/CAMLIBS environment is broken"
-    ),
-    "storage": "the camera's storage is full: capture to 'Internal RAM' or empty the card",
-}
-
-
-def classify_gp_error(code: int) -> ErrorClass:
-    """The class of a libgphoto2 result code (``"unknown"`` for codes not in the table)."""
-    entry = GP_ERRORS.get(code)
-    return entry[1] if entry is not None else "unknown"
-
-
-def camera_error(
-    code: int, message: str, *, context: Literal["open", "config", "capture"] = "capture"
-) -> CameraError:
-    """The :mod:`drivers.errors` exception for a libgphoto2 result ``code`` (spec §3.2).
-
-    -110 → busy; -10 → timeout; -7, -34, -35, -37, -51, -52, -105 → disconnected (reconnect);
-    -53, -60 → disconnected with a hint (another program holds the camera; retried slowly);
-    -3, -115 → storage full; -2 → configuration error; -1 → configuration error during
-    configuration (the camera refused the value), else a plain :class:`CameraError`; -6 →
-    unsupported; everything else (-113, -107, -108, -112, -4, -5, -31, -102, unknown codes) →
-    :class:`CameraError`. The exception's ``code`` is always ``code``.
-    """
-    name = GP_ERRORS.get(code, (f"GP_ERROR {code}", "unknown"))[0]
-    kind = classify_gp_error(code)
-    text = f"camera {context}: {message} (libgphoto2 {code} {name})"
-    hint = _HINTS.get(kind)
-    if hint is not None:
-        text = f"{text}; {hint}"
-    if code == -110:
-        return CameraBusyError(text, code)
-    if code == -10:
-        return CameraTimeoutError(text, code)
-    if kind in ("reconnect", "disconnect", "environment"):
-        return CameraDisconnectedError(text, code)
-    if kind == "storage":
-        return CameraStorageFullError(text, code)
-    if code == -2 or (code == -1 and context == "config"):
-        return CameraConfigError(text, code)
-    if code == -6:
-        return CameraUnsupportedError(text, code)
-    return CameraError(text, code)
-
-
-class CameraWatchdogError(CameraTimeoutError):
-    """A gphoto2 call did not return within its watchdog time; the worker was killed."""
-
-
-class CameraWorkerDiedError(CameraDisconnectedError):
-    """The gphoto2 worker process died during a call (a crash inside the library)."""
-
-
-# --- choices and raw values --------------------------------------------------------------
-
-
-def parse_shutter_s(choice: str) -> float | None:
-    """Seconds from a shutter-speed choice (``"0.0200s"``, ``"1/50"``, ``"1 1/3"``, ``"30"``).
-
-    ``None`` for choices that are not a time (``"Bulb"``, ``"Time"``).
-    """
-    text = choice.strip().removesuffix("s").strip()
-    match = re.fullmatch(r"(?:(\d+)\s+)?(\d+)/(\d+)", text)
-    if match is not None:
-        whole = float(match.group(1) or 0)
-        denominator = float(match.group(3))
-        if denominator == 0:
-            return None
-        return whole + float(match.group(2)) / denominator
-    try:
-        value = float(text)
-    except ValueError:
-        return None
-    return value if math.isfinite(value) and value > 0 else None
-
-
-def parse_f_number(choice: str) -> float | None:
-    """The f-number of a choice such as ``"f/5.6"`` (or ``"5.6"``); ``None`` if not a number."""
-    text = choice.strip().removeprefix("f/")
-    try:
-        value = float(text)
-    except ValueError:
-        return None
-    return value if math.isfinite(value) and value > 0 else None
-
-
-def parse_iso(choice: str) -> float | None:
-    """The ISO number of a choice such as ``"400"``; ``None`` for ``"Auto"``, ``"Hi 1"`` …."""
-    text = choice.strip()
-    return float(text) if text.isdigit() and int(text) > 0 else None
-
-
-def shutter_s_from_raw(raw: int) -> float | None:
-    """Seconds from PTP ExposureTime (0x500D, units of 1/10000 s); ``None`` for Bulb/Time."""
-    if raw in (0xFFFFFFFF, 0xFFFFFFFD) or raw <= 0:
-        return None
-    return raw / 10000.0
-
-
-def f_number_from_raw(raw: int) -> float | None:
-    """F-number from PTP FNumber (0x5007, units of 1/100); ``None`` when 0 (no CPU lens)."""
-    return raw / 100.0 if raw > 0 else None
-
-
-def iso_from_raw(raw: int) -> float | None:
-    """ISO from PTP ExposureIndex (0x500F); ``None`` when 0."""
-    return float(raw) if raw > 0 else None
-
-
-def _matches(requested: float, offered: float, *, shutter: bool) -> bool:
-    tol = max(CHOICE_REL_TOL * abs(requested), SHUTTER_ABS_TOL_S if shutter else 0.0)
-    return abs(offered - requested) <= tol
-
-
-def nearest_choice(
-    requested: float,
-    choices: Sequence[str],
-    parse: Callable[[str], float | None],
-    *,
-    what: str,
-    shutter: bool = False,
-) -> str:
-    """The choice string whose value is nearest ``requested``, if it lies within tolerance.
-
-    Tolerance: :data:`CHOICE_REL_TOL` relative, and for shutter times at least
-    :data:`SHUTTER_ABS_TOL_S`. Raises :class:`CameraConfigError` naming the allowed values
-    when no choice is close enough (a strict validator: nothing is snapped silently).
-    """
-    offered = [(value, choice) for choice in choices if (value := parse(choice)) is not None]
-    if offered:
-        value, choice = min(offered, key=lambda vc: abs(vc[0] - requested))
-        if _matches(requested, value, shutter=shutter):
-            return choice
-    allowed = ", ".join(choice for _, choice in offered) or "none"
-    raise CameraConfigError(
-        f"{what} {requested:g} is not offered by the camera (allowed: {allowed})"
-    )
-
-
-@dataclass(frozen=True)
-class _Setting:
-    """How one :class:`CameraSettings` field maps onto libgphoto2 widgets."""
-
-    field: str
-    widget: str
-    raw: str | None = None
-    parse: Callable[[str], float | None] | None = None
-    from_raw: Callable[[int], float | None] | None = None
-    shutter: bool = False
-
-
-_SETTINGS: Final[tuple[_Setting, ...]] = (
-    _Setting("capture_target", "capturetarget"),
-    _Setting("image_quality", "imagequality"),
-    _Setting("iso", "iso", "500f", parse_iso, iso_from_raw),
-    _Setting("shutter_s", "shutterspeed", "500d", parse_shutter_s, shutter_s_from_raw, True),
-    _Setting("f_number", "f-number", "5007", parse_f_number, f_number_from_raw),
-)
-SETTING_FIELDS: Final = tuple(s.field for s in _SETTINGS)
-"""The :class:`CameraSettings` fields this backend sets, in the order it sets them."""
-
-
-# --- the worker process ------------------------------------------------------------------
-
-_Reply = tuple[Any, ...]
-
-
-class _WorkerError(Exception):
-    """A condition the worker reports with a libgphoto2-style code (camera not found …)."""
-
-    def __init__(self, code: int, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-class _WorkerSession:
-    """The gphoto2 session inside the worker process: thin wrappers over library calls."""
-
-    def __init__(self, gp: Any) -> None:
-        self.gp = gp
-        self.cam: Any = None
-        self.faults: dict[str, deque[tuple[str, float, int]]] = {}
-
-    def handle(self, op: str, kwargs: Mapping[str, Any]) -> Any:
-        pending = self.faults.get(op)
-        if pending:
-            self._apply_fault(*pending.popleft())
-        handlers: dict[str, Callable[..., Any]] = {
-            "autodetect": self.autodetect,
-            "open": self.open,
-            "close": self.close,
-            "get_widget": self.get_widget,
-            "set_widget": self.set_widget,
-            "capture": self.capture,
-            "preview": self.preview,
-            "fault": self.fault,
-        }
-        handler = handlers.get(op)
-        if handler is None:
-            raise ValueError(f"unknown worker operation {op!r}")
-        return handler(**kwargs)
-
-    def _apply_fault(self, action: str, duration_s: float, code: int) -> None:
-        if action == "hang":
-            time.sleep(duration_s)
-        elif action == "crash":
-            os.kill(os.getpid(), signal.SIGSEGV)
-        elif action == "exit":
-            os._exit(3)
-        elif action == "error":
-            raise _WorkerError(code, f"injected fault: {GP_ERRORS.get(code, ('?',))[0]}")
-
-    def fault(self, target_op: str, action: str, duration_s: float, code: int, count: int) -> None:
-        queue = self.faults.setdefault(target_op, deque())
-        queue.extend([(action, duration_s, code)] * count)
-
-    def _require(self) -> Any:
-        if self.cam is None:
-            raise _WorkerError(-105, "no camera session is open")
-        return self.cam
-
-    def autodetect(self) -> list[tuple[str, str]]:
-        return [(str(n), str(a)) for n, a in self.gp.Camera.autodetect().items()]
-
-    def open(self, models: Sequence[str], serial: str | None) -> dict[str, str]:
-        gp = self.gp
-        self.close()
-        detected = self.autodetect()
-        candidates = [(name, addr) for name, addr in detected if name in models]
-        if not candidates:
-            found = ", ".join(f"{n!r} at {a}" for n, a in detected) or "no camera"
-            raise _WorkerError(
-                GP_ERROR_MODEL_NOT_FOUND,
-                f"no camera of model {', '.join(map(repr, models))} detected (found {found}; "
-                "accept_models selects which models are used)",
-            )
-        ports = gp.PortInfoList()
-        ports.load()
-        abilities = gp.CameraAbilitiesList()
-        abilities.load()
-        serials: list[str] = []
-        for name, addr in candidates:
-            cam = gp.Camera()
-            cam.set_port_info(ports[ports.lookup_path(addr)])
-            cam.set_abilities(abilities[abilities.lookup_model(name)])
-            cam.init()
-            info = self._identity(cam, name)
-            if serial is not None and info["serial"] != serial:
-                serials.append(info["serial"])
-                self._exit_quietly(cam)
-                del cam
-                gc.collect()
-                continue
-            self.cam = cam
-            return info
-        raise _WorkerError(
-            GP_ERROR_MODEL_NOT_FOUND,
-            f"no {', '.join(map(repr, models))} with serial {serial!r} (found serials {serials})",
-        )
-
-    def _text(self, cam: Any, name: str) -> str:
-        gp = self.gp
-        try:
-            widget = cam.get_single_config(name)
-        except gp.GPhoto2Error:
-            return ""
-        if widget.get_type() != gp.GP_WIDGET_TEXT:
-            return ""
-        value = widget.get_value()
-        return str(value).strip() if value else ""
-
-    def _identity(self, cam: Any, model: str) -> dict[str, str]:
-        gp = self.gp
-        return {
-            "model": model,
-            "port": str(cam.get_port_info().get_path()),
-            "serial": self._text(cam, "serialnumber"),
-            "firmware": self._text(cam, "deviceversion"),
-            "lens": self._text(cam, "lensname"),
-            "manufacturer": self._text(cam, "manufacturer"),
-            "device_model": self._text(cam, "cameramodel"),
-            "libgphoto2": str(gp.gp_library_version(gp.GP_VERSION_SHORT)[0]),
-            "python_gphoto2": str(gp.__version__),
-        }
-
-    def _exit_quietly(self, cam: Any) -> None:
-        try:
-            cam.exit()
-        except self.gp.GPhoto2Error as exc:
-            log.debug("exit of the old camera session failed: %s", exc)
-
-    def close(self) -> None:
-        if self.cam is not None:
-            self._exit_quietly(self.cam)
-            self.cam = None
-            gc.collect()
-
-    def get_widget(self, name: str, with_value: bool) -> dict[str, Any] | None:
-        gp = self.gp
-        cam = self._require()
-        try:
-            widget = cam.get_single_config(name)
-        except gp.GPhoto2Error as exc:
-            if exc.code == GP_ERROR_BAD_PARAMETERS:
-                return None
-            raise
-        kind = widget.get_type()
-        info: dict[str, Any] = {
-            "readonly": bool(widget.get_readonly()),
-            "choices": [],
-            "kind": int(kind),
-        }
-        if kind in (gp.GP_WIDGET_RADIO, gp.GP_WIDGET_MENU):
-            info["choices"] = [str(c) for c in widget.get_choices()]
-        if with_value:
-            info["value"] = widget.get_value()
-        return info
-
-    def set_widget(self, name: str, value: str) -> None:
-        cam = self._require()
-        widget = cam.get_single_config(name)
-        widget.set_value(value)
-        cam.set_single_config(name, widget)
-
-    def _drain(self, cam: Any, timeout_ms: int, limit: int = 100) -> list[str]:
-        """Read pending events until none is left; delete stray files (companions …)."""
-        gp = self.gp
-        strays: list[str] = []
-        for _ in range(limit):
-            kind, data = cam.wait_for_event(timeout_ms)
-            if kind == gp.GP_EVENT_TIMEOUT:
-                break
-            if kind == gp.GP_EVENT_FILE_ADDED:
-                strays.append(posixpath.join(data.folder, data.name))
-                try:
-                    cam.file_delete(data.folder, data.name)
-                except gp.GPhoto2Error as exc:
-                    strays.append(f"(not deleted: {exc})")
-        return strays
-
-    def capture(self, delete: bool, drain_timeout_ms: int) -> dict[str, Any]:
-        gp = self.gp
-        cam = self._require()
-        strays = self._drain(cam, drain_timeout_ms)
-        path = cam.capture(gp.GP_CAPTURE_IMAGE)
-        camera_file = cam.file_get(path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
-        # The memoryview does not keep the CameraFile alive: copy before dropping it.
-        data = bytes(memoryview(camera_file.get_data_and_size()))
-        del camera_file
-        warnings = [f"stray file from an earlier capture: {s}" for s in strays]
-        if delete:
-            try:
-                cam.file_delete(path.folder, path.name)
-            except gp.GPhoto2Error as exc:
-                warnings.append(f"could not delete {path.folder}/{path.name}: {exc}")
-        return {"data": data, "path": posixpath.join(path.folder, path.name), "warnings": warnings}
-
-    def preview(self) -> bytes:
-        cam = self._require()
-        camera_file = cam.capture_preview()
-        data = bytes(memoryview(camera_file.get_data_and_size()))
-        del camera_file
-        return data
-
-
-def _worker_main(conn: Connection, environment: dict[str, str]) -> None:
-    """Entry point of the worker process: apply the environment, import gphoto2, serve."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    os.environ.update(environment)
-    import gphoto2 as gp
-
-    # gphoto2/__init__ rewrites IOLIBS from VCAMERADIR; an explicit choice wins.
-    os.environ.update(environment)
-    session = _WorkerSession(gp)
-    try:
-        while True:
-            try:
-                op, kwargs = conn.recv()
-            except (EOFError, OSError):
-                break
-            if op == "quit":
-                session.close()
-                conn.send(("ok", None))
-                break
-            reply: _Reply
-            try:
-                reply = ("ok", session.handle(op, kwargs))
-            except gp.GPhoto2Error as exc:
-                reply = ("gperr", int(exc.code), str(exc.string))
-            except _WorkerError as exc:
-                reply = ("gperr", exc.code, str(exc))
-            except Exception as exc:
-                reply = ("exc", f"{type(exc).__name__}: {exc}")
-            conn.send(reply)
-    finally:
-        session.close()
-        conn.close()
-
-
-class _WorkerHungError(Exception):
-    pass
-
-
-class _WorkerGoneError(Exception):
-    pass
-
-
-def _describe_exit(exitcode: int | None) -> str:
-    if exitcode is None:
-        return "still running"
-    if exitcode < 0:
-        try:
-            return f"killed by {signal.Signals(-exitcode).name}"
-        except ValueError:
-            return f"killed by signal {-exitcode}"
-    return f"exit code {exitcode}"
-
-
-class _Worker:
-    """One worker process and the parent's end of its pipe."""
-
-    def __init__(self, ctx: SpawnContext, environment: Mapping[str, str]) -> None:
-        parent_conn, child_conn = ctx.Pipe(duplex=True)
-        self.process: SpawnProcess = ctx.Process(
-            target=_worker_main,
-            args=(child_conn, dict(environment)),
-            name="labctl-gphoto2",
-            daemon=True,
-        )
-        self.process.start()
-        child_conn.close()
-        self.conn = parent_conn
-        self.pid = self.process.pid
-
-    def exit_description(self) -> str:
-        self.process.join(1.0)
-        return _describe_exit(self.process.exitcode)
-
-    def call(self, op: str, timeout_s: float, kwargs: Mapping[str, Any]) -> _Reply:
-        """Send one request and wait ``timeout_s`` real seconds for its reply."""
-        try:
-            self.conn.send((op, dict(kwargs)))
-        except OSError as exc:
-            raise _WorkerGoneError from exc
-        ready = wait([self.conn, self.process.sentinel], timeout=timeout_s)
-        if self.conn in ready:
-            try:
-                reply: _Reply = self.conn.recv()
-            except (EOFError, OSError) as exc:
-                raise _WorkerGoneError from exc
-            return reply
-        if ready:
-            raise _WorkerGoneError
-        raise _WorkerHungError
-
-    def kill(self) -> None:
-        if self.process.is_alive():
-            self.process.kill()
-        self._finish()
-
-    def stop(self, timeout_s: float) -> None:
-        """Ask the worker to end its session and exit; kill it if it does not."""
-        if self.process.is_alive():
-            with contextlib.suppress(_WorkerHungError, _WorkerGoneError):
-                self.call("quit", timeout_s, {})
-            self.process.join(timeout_s)
-            if self.process.is_alive():
-                self.process.kill()
-        self._finish()
-
-    def _finish(self) -> None:
-        self.process.join(5.0)
-        self.conn.close()
-        if self.process.exitcode is not None:
-            self.process.close()
-
-
-def detect_cameras(
-    environment: Mapping[str, str] | None = None, timeout_s: float = 30.0
-) -> list[tuple[str, str]]:
-    """``(model, port)`` of every camera libgphoto2 detects, asked in a short-lived worker.
-
-    ``environment`` is applied in the worker before gphoto2 is imported (the virtual camera
-    feeder provides one). Raises :class:`CameraTimeoutError` if detection hangs longer than
-    ``timeout_s`` real seconds.
-    """
-    worker = _Worker(multiprocessing.get_context("spawn"), environment or {})
-    try:
-        reply = worker.call("autodetect", timeout_s, {})
-    except _WorkerHungError:
-        worker.kill()
-        raise CameraWatchdogError(
-            f"camera detection did not finish within {timeout_s:g} s"
-        ) from None
-    except _WorkerGoneError:
-        description = worker.exit_description()
-        worker.kill()
-        raise CameraWorkerDiedError(f"camera detection crashed ({description})") from None
-    worker.stop(5.0)
-    if reply[0] == "ok":
-        return [(str(name), str(port)) for name, port in reply[1]]
-    if reply[0] == "gperr":
-        raise camera_error(int(reply[1]), str(reply[2]), context="open")
-    raise CameraError(f"camera detection failed: {reply[1]}")
-
 
 # --- the parent side ---------------------------------------------------------------------
 
@@ -774,6 +165,8 @@ class NikonCamera(Camera):
       microscope focuses, not the body).
     * ``delete_after_download`` — delete each picture from the camera after downloading it.
     * ``drain_timeout_ms`` — per-poll timeout of the event drain before each capture.
+    * ``worker_factory`` — makes each worker process (:class:`Worker` by default); tests of
+      the watchdog, retry and restart paths pass one whose workers misbehave on request.
 
     Assumptions where the spec is silent: a disconnect is raised to the caller and the next
     call reconnects (the engine decides whether to retry the frame and marks the gap);
@@ -803,6 +196,7 @@ class NikonCamera(Camera):
         autofocus: bool = False,
         delete_after_download: bool = True,
         drain_timeout_ms: int = 10,
+        worker_factory: WorkerFactory = Worker,
     ) -> None:
         if not accept_models:
             raise ValueError("accept_models must name at least one camera model")
@@ -832,9 +226,9 @@ class NikonCamera(Camera):
         self.missing_settings: tuple[str, ...] = ()
         self._desired = settings if settings is not None else CameraSettings()
         self._readback = CameraSettings(image_quality=None, capture_target=None)
-        self._ctx = multiprocessing.get_context("spawn")
+        self._worker_factory = worker_factory
         self._lock = threading.Lock()
-        self._worker_slot: list[_Worker] = []
+        self._worker_slot: list[Worker] = []
         self._worker_started_s = 0.0
         self._session_open = False
         self._needs_reconnect = False
@@ -846,11 +240,11 @@ class NikonCamera(Camera):
         weakref.finalize(self, _kill_workers, self._worker_slot)
 
     @property
-    def _worker(self) -> _Worker | None:
+    def _worker(self) -> Worker | None:
         return self._worker_slot[0] if self._worker_slot else None
 
     @_worker.setter
-    def _worker(self, worker: _Worker | None) -> None:
+    def _worker(self, worker: Worker | None) -> None:
         self._worker_slot[:] = [worker] if worker is not None else []
 
     # public API ----------------------------------------------------------------------
@@ -915,7 +309,7 @@ class NikonCamera(Camera):
 
     def allowed(self, field_name: str) -> tuple[str, ...]:
         """The choices the camera offers for a :class:`CameraSettings` field (empty if absent)."""
-        spec = _setting(field_name)
+        spec = setting_spec(field_name)
         with self._lock:
             self._ensure_session()
             info = self._config_call("get_widget", name=spec.widget, with_value=False)
@@ -978,47 +372,15 @@ class NikonCamera(Camera):
             self._events.clear()
             return events
 
-    def inject_worker_fault(
-        self,
-        op: str,
-        action: Literal["hang", "crash", "exit", "error"],
-        duration_s: float = 0.0,
-        *,
-        code: int = -1,
-        count: int = 1,
-    ) -> None:
-        """Testing aid: make the worker misbehave at the start of its next ``count`` ``op``s.
-
-        ``"hang"`` sleeps ``duration_s`` seconds (a library call that does not return),
-        ``"crash"`` raises SIGSEGV in the worker, ``"exit"`` ends it abruptly, ``"error"``
-        answers libgphoto2 result ``code`` (-110 busy, -10, -52 … which the virtual camera
-        never produces). ``op`` is a worker request: ``"capture"``, ``"open"``,
-        ``"get_widget"`` …. The engine never calls this; it exists so the watchdog, retry and
-        restart paths are tested on a real worker process.
-        """
-        if count < 1:
-            raise ValueError(f"count must be >= 1, got {count}")
-        with self._lock:
-            self._ensure_session()
-            self._call(
-                "fault",
-                self.timeouts.config_s,
-                target_op=op,
-                action=action,
-                duration_s=duration_s,
-                code=code,
-                count=count,
-            )
-
     # worker and session ----------------------------------------------------------------
 
     def _event(self, kind: str, message: str) -> None:
         self._events.append(CameraEvent(self.clock.now_s(), kind, message))
         log.info("camera %s: %s", kind, message)
 
-    def _ensure_worker(self) -> _Worker:
+    def _ensure_worker(self) -> Worker:
         if self._worker is None:
-            self._worker = _Worker(self._ctx, self.environment)
+            self._worker = self._worker_factory(self.environment)
             self._worker_started_s = self.clock.now_s()
             self.stats.workers_started += 1
             self._session_open = False
@@ -1041,7 +403,7 @@ class NikonCamera(Camera):
         worker = self._ensure_worker()
         try:
             reply = worker.call(op, timeout_s, kwargs)
-        except _WorkerHungError:
+        except WorkerHungError:
             self.stats.watchdog_kills += 1
             pid = worker.pid
             self._discard_worker()
@@ -1051,7 +413,7 @@ class NikonCamera(Camera):
             )
             self._event("watchdog", message)
             raise CameraWatchdogError(message) from None
-        except _WorkerGoneError:
+        except WorkerGoneError:
             self.stats.worker_deaths += 1
             description = worker.exit_description()
             self._discard_worker()
@@ -1183,7 +545,7 @@ class NikonCamera(Camera):
 
     # settings -------------------------------------------------------------------------
 
-    def _read_setting(self, spec: _Setting) -> Any:
+    def _read_setting(self, spec: Setting) -> Any:
         info = self._config_call("get_widget", name=spec.widget, with_value=spec.raw is None)
         if info is None:
             return None
@@ -1200,13 +562,13 @@ class NikonCamera(Camera):
         return value
 
     def _read_settings(self) -> CameraSettings:
-        values = {spec.field: self._read_setting(spec) for spec in _SETTINGS}
+        values = {spec.field: self._read_setting(spec) for spec in SETTINGS}
         return CameraSettings(**values)
 
     def _apply(self, settings: CameraSettings) -> CameraSettings:
-        plan: list[tuple[_Setting, str, Any, bool]] = []
+        plan: list[tuple[Setting, str, Any, bool]] = []
         missing: list[str] = []
-        for spec in _SETTINGS:
+        for spec in SETTINGS:
             requested = getattr(settings, spec.field)
             if requested is None:
                 continue
@@ -1224,7 +586,7 @@ class NikonCamera(Camera):
             plan.append((spec, choice, requested, bool(info["readonly"])))
         for spec, choice, _requested, readonly in plan:
             if readonly:
-                if self._read_setting(spec) == _value_of(spec, choice):
+                if self._read_setting(spec) == value_of(spec, choice):
                     continue
                 raise CameraConfigError(
                     f"'{spec.widget}' is read-only on this camera; set {choice!r} on the body"
@@ -1233,8 +595,8 @@ class NikonCamera(Camera):
         readback = self._read_settings()
         for spec, choice, requested, _readonly in plan:
             got = getattr(readback, spec.field)
-            expected = _value_of(spec, choice)
-            if not _same(spec, expected, got):
+            expected = value_of(spec, choice)
+            if not same_value(spec, expected, got):
                 raise CameraConfigError(
                     f"{spec.field}: asked {requested!r} (choice {choice!r}), "
                     f"the camera reports {got!r}"
@@ -1247,7 +609,7 @@ class NikonCamera(Camera):
         self._readback = readback
         return readback
 
-    def _choose(self, spec: _Setting, requested: Any, info: Mapping[str, Any]) -> str:
+    def _choose(self, spec: Setting, requested: Any, info: Mapping[str, Any]) -> str:
         choices: list[str] = list(info["choices"])
         if spec.parse is None:
             if str(requested) not in choices:
@@ -1357,30 +719,10 @@ class NikonCamera(Camera):
         attempts.warnings.append(f"capture attempt {attempts.total}: corrupt download: {message}")
 
 
-def _kill_workers(slot: list[_Worker]) -> None:
+def _kill_workers(slot: list[Worker]) -> None:
     for worker in slot:
         worker.kill()
     slot.clear()
-
-
-def _setting(field_name: str) -> _Setting:
-    for spec in _SETTINGS:
-        if spec.field == field_name:
-            return spec
-    raise ValueError(f"unknown camera setting {field_name!r}; known: {', '.join(SETTING_FIELDS)}")
-
-
-def _value_of(spec: _Setting, choice: str) -> Any:
-    if spec.parse is None:
-        return choice
-    value = spec.parse(choice)
-    return int(value) if value is not None and spec.field == "iso" else value
-
-
-def _same(spec: _Setting, expected: Any, got: Any) -> bool:
-    if spec.parse is None or expected is None or got is None:
-        return bool(expected == got)
-    return _matches(float(expected), float(got), shutter=spec.shutter)
 
 
 def _merge(base: CameraSettings, changes: CameraSettings) -> CameraSettings:

@@ -1,0 +1,155 @@
+"""Explicit recovery of a crashed run: :func:`mark_failed` rebuilds it through the writer."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from contextlib import suppress
+from functools import partial
+from pathlib import Path
+
+from labctl.store._disk import RECORD_MARGIN_BYTES, check_disk_space, fsync_dir
+from labctl.store._journal import encode_line
+from labctl.store._layout import (
+    JOURNAL_NAME,
+    RESERVE_NAME,
+    RunFileError,
+    run_dir_path,
+    utc_now_iso,
+)
+from labctl.store._reader import (
+    RunFile,
+    open_run,
+)
+from labctl.store._writer import RunWriter, close_fields
+
+
+def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
+    """Write the committed content of ``src`` into a fresh run file in ``work_dir``, through
+    the same writer (so the layout is identical), closed as ``"failed"``."""
+    w = RunWriter.__new__(RunWriter)
+    w._open(
+        src.run_id,
+        work_dir,
+        src.protocol_text,
+        dict(src.provenance),
+        src.n_drums,
+        expected_bytes=None,
+        reserve_bytes=0,
+        durable=False,
+        start_time=src.start_time,
+    )
+    for av in src.avalanches:
+        w.begin_avalanche(av.theta_start_deg, av.start_time, av.drum_geometry, av.roll_offset_deg)
+        for t, pos in zip(av.stage_time_s, av.stage_position_deg, strict=True):
+            w.log_stage(float(t), float(pos))
+        truth = av.theta_true_deg
+        for i in range(av.n_frames):
+            stage = float(av.stage_deg[i])
+            w.record(
+                float(av.time_s[i]),
+                av.frame(i),
+                av.theta_deg[i],
+                av.sigma_deg[i],
+                av.quality[i],
+                theta_true_deg=None if truth is None else truth[i],
+                stage_deg=None if math.isnan(stage) else stage,
+                seq=int(av.seq[i]),
+            )
+        current = w._av
+        assert current is not None
+        w._guarded("ending an avalanche", partial(w._end_avalanche, current, av.end_time))
+
+    def events() -> None:
+        for e in src.events:
+            w._append_event(e.time_s, e.step, e.message, e.avalanche, e.utc)
+        w._append_event(math.nan, "recovery", note, 0)
+        w._f.attrs.modify("recovery", note)
+
+    w._guarded("copying the events", events)
+    w._guarded("closing the run", lambda: w._finish("failed", reason, src.end_time))
+    return w.path
+
+
+def mark_failed(
+    path: str | os.PathLike[str], reason: str, *, keep_original: bool = True
+) -> Path | None:
+    """Close a crashed run (status ``"running"``, writer gone) as ``"failed"``; explicit,
+    never automatic.
+
+    A crashed file is not written to again (HDF5 may have left new, uncommitted objects
+    beyond the last flushed end of the file, which a write would trip over or overwrite).
+    Instead its committed rows — frames, θ, stage log, events, calibration, provenance — are
+    copied into a fresh file through the normal writer, with ``status="failed"``, this
+    ``reason``, a ``recovery`` event and root ``@recovery`` note. The fresh file takes the
+    run file's name; the crashed original moves to ``DIR/<run-id>/crashed-<UTC>.h5``
+    (returned) or, with ``keep_original=False``, is deleted. The journal gets a ``close``
+    line and the disk reserve is released.
+
+    Every committed frame is checked against its CRC-32, and every row against the journal,
+    before anything is copied; a failed check raises and leaves the file untouched. Should
+    the process die between the two final renames, the rebuilt file is in
+    ``DIR/<run-id>/recovery/`` and the original in ``DIR/<run-id>/crashed-*.h5``.
+
+    Raises :class:`RunFileError` if the file is not a crashed run (any other status), is
+    still open by a live writer or fails its checks, :class:`DiskSpaceError` if the folder
+    cannot hold the copy.
+    """
+    p = Path(path)
+    if not isinstance(reason, str) or not reason:
+        raise ValueError("give the reason the run failed (a non-empty string)")
+    run_dir = run_dir_path(p)
+    work = run_dir / "recovery"
+    stamp = utc_now_iso().replace(":", "").replace("-", "")[:15]
+    crashed = run_dir / f"crashed-{stamp}Z.h5"
+    with open_run(p) as src:
+        if src.status != "running":
+            raise RunFileError(
+                f"{p}: status is {src.status!r}; only a crashed run (status 'running') "
+                "can be marked failed"
+            )
+        report = src.verify()
+        if not report.ok:
+            raise RunFileError(
+                f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
+                f"journal mismatches {list(report.journal_mismatches)[:5]}); not rebuilt, the "
+                "file is left as it is"
+            )
+        check_disk_space(p.parent, p.stat().st_size + 4 * RECORD_MARGIN_BYTES)
+        frames = src.n_frames
+        kept = (
+            f"kept {frames} committed frames in {len(src.avalanches)} avalanches and "
+            f"{len(src.events)} events"
+        )
+        where = f"the crashed file is kept as {run_dir.name}/{crashed.name}"
+        note = f"rebuilt after a crash on {utc_now_iso()}: {reason}; {kept}; " + (
+            where if keep_original else "the crashed file was deleted"
+        )
+        if work.exists():
+            shutil.rmtree(work)  # scratch left by an interrupted earlier attempt
+        work.mkdir(parents=True)
+        try:
+            rebuilt = _rebuild(src, work, reason, note)
+        except RunFileError as exc:
+            raise RunFileError(f"{p}: recovery failed: {exc}") from exc
+    os.replace(p, crashed)
+    os.replace(rebuilt, p)
+    fsync_dir(run_dir)
+    fsync_dir(p.parent)
+    shutil.rmtree(work)
+    journal = run_dir / JOURNAL_NAME
+    if journal.exists():
+        fd = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+        try:
+            # Start on a fresh line in case the crash tore the last one.
+            os.write(fd, b"\n" + encode_line(close_fields("failed", reason, utc_now_iso())))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    with suppress(FileNotFoundError):
+        (run_dir / RESERVE_NAME).unlink()
+    if keep_original:
+        return crashed
+    crashed.unlink()
+    return None
