@@ -20,7 +20,7 @@ import pytest
 from drivers.pi_c867 import C867Stage
 from labctl.cli import main
 from labctl.clock import VirtualClock, WallClock
-from labctl.store_reader import open_run
+from labctl.store import open_run
 from simulators.c867 import C867Config, C867Emulator
 from simulators.sim_stage import SimStage
 
