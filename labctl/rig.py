@@ -112,9 +112,25 @@ def real_stage(lab: Lab, clock: Clock) -> Stage:
     return C867Stage(host=s.host, tcp_port=s.tcp_port, **_c867_options(lab, clock))
 
 
+def require_gphoto2() -> None:
+    """A one-line :class:`UserError` unless python-gphoto2 can be imported.
+
+    The binding comes with the ``camera`` extra (it has wheels for Linux and some macOS
+    builds, none for Windows), so that analysis laptops install labctl without it."""
+    import importlib.util
+
+    if importlib.util.find_spec("gphoto2") is None:
+        raise UserError(
+            "camera backend gphoto2 needs python-gphoto2, which is not installed: "
+            "pip install 'labctl[camera]'"
+        )
+
+
 def _nikon(lab: Lab, clock: Clock) -> Camera:
     """The gphoto2 camera configured from the lab file (no connection yet)."""
     from drivers.nikon import NikonCamera
+
+    require_gphoto2()
 
     c = lab.camera
     return NikonCamera(
@@ -440,6 +456,7 @@ def _through_drivers_rig(p: Protocol, lab: Lab, seed: int, time_scale: float) ->
     from simulators.sim_camera import encode_jpeg
     from simulators.vcamera import VCAMERA_MODEL, VirtualCameraFeeder, vcamera_unavailable_reason
 
+    require_gphoto2()
     reason = vcamera_unavailable_reason()
     if reason is not None:
         raise UserError(f"--through-drivers needs libgphoto2's virtual camera: {reason}")
