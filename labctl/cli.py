@@ -16,6 +16,7 @@ from typing import Any, TextIO
 
 from drivers.errors import DeviceError
 from labctl import __version__
+from labctl.completion import SHELLS
 from labctl.errors import InvalidFileError, Problem, UserError
 
 Handler = Callable[[argparse.Namespace, TextIO], int]
@@ -94,10 +95,43 @@ def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_schema(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.lab import lab_json_schema
     from labctl.protocol import json_schema
 
-    json.dump(json_schema(), out, indent=2)
+    json.dump(lab_json_schema() if args.lab else json_schema(), out, indent=2)
     out.write("\n")
+    return 0
+
+
+# -- protocols, completion -----------------------------------------------------------------
+
+
+def cmd_protocols(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.catalog import shipped_protocols
+
+    shipped = shipped_protocols()
+    if args.json:
+        json.dump([s.as_dict() for s in shipped], out, indent=2)
+        out.write("\n")
+        return 0
+    head = f"{'name':<20} {'beads':<16} {'fluid':<14} {'salt mol/L':>10} {'Pe':>5}"
+    print(f"{head}  θ_start (deg)  record", file=out)
+    for s in shipped:
+        beads = f"{s.diameter_um:g} µm {s.material}"
+        angles = ", ".join(f"{a:g}" for a in s.theta_start_deg)
+        print(
+            f"{s.name:<20} {beads:<16} {s.fluid:<14} {s.salt_mol_l:>10g} {s.peclet:>5.0f}  "
+            f"{angles:<13}  "
+            f"{s.frames} frames over {s.record_duration_s / 3600:g} h",
+            file=out,
+        )
+    return 0
+
+
+def cmd_completion(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.completion import completion_script
+
+    out.write(completion_script(build_parser(), args.shell))
     return 0
 
 
@@ -105,10 +139,11 @@ def cmd_schema(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.catalog import resolve_protocol
     from labctl.plan import format_plan, frame_bytes_estimate, make_plan
     from labctl.protocol import load_protocol
 
-    p = load_protocol(args.protocol, args.overrides).protocol
+    p = load_protocol(resolve_protocol(args.protocol), args.overrides).protocol
     lab = _lab_for(args, default_sim=True)
     frame_bytes = frame_bytes_estimate(
         p.camera.image_quality, lab.lab.simulated, lab.lab.sim.render_scale
@@ -127,13 +162,24 @@ def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.runlog import run_output, run_summary
+
+    with run_output(out, args.log, args.json) as io:
+        code = _run(args, io.text, io.reporter, io.on_end)
+    if args.json and io.ended:
+        json.dump(run_summary(io.ended[0]), out, indent=2)
+        out.write("\n")
+    return code
+
+
+def _run(args: argparse.Namespace, out: TextIO, reporter: Any, on_end: Any) -> int:
     from pathlib import Path
 
+    from labctl.catalog import resolve_protocol
     from labctl.protocol import load_protocol
-    from labctl.report import TerminalReporter
     from labctl.runner import RunRequest, run_experiment
 
-    loaded = load_protocol(args.protocol, args.overrides)
+    loaded = load_protocol(resolve_protocol(args.protocol), args.overrides)
     lab = _lab_for(args, default_sim=True)
     if args.through_drivers and not lab.lab.simulated:
         raise UserError("--through-drivers runs the real drivers on simulated hardware: use --sim")
@@ -159,7 +205,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         time_scale=args.time_scale,
         command_line=" ".join(["labctl", *sys.argv[1:]]),
     )
-    return run_experiment(req, TerminalReporter(out), out)
+    return run_experiment(req, reporter, out, on_end=on_end)
 
 
 # -- show ----------------------------------------------------------------------------------
@@ -301,14 +347,18 @@ def cmd_stage(args: argparse.Namespace, out: TextIO) -> int:
     with stage:
         if args.action == "info":
             ident = stage.identity().as_dict()
-            info: dict[str, Any] = {
-                **{f"identity.{k}": v for k, v in ident.items() if v},
+            state: dict[str, Any] = {
                 "referenced": stage.is_referenced(),
                 "servo_on": stage.servo_on(),
                 "position_deg": stage.position_deg(),
                 "soft_limits_deg": [stage.limits.min_deg, stage.limits.max_deg],
                 "max_speed_deg_s": stage.limits.max_speed_deg_s,
             }
+            if args.json:
+                json.dump({"identity": ident, **state}, out, indent=2)
+                out.write("\n")
+                return 0
+            info = {**{f"identity.{k}": v for k, v in ident.items() if v}, **state}
             for k, v in info.items():
                 print(f"{k:<22} {v}", file=out)
             return 0
@@ -341,7 +391,12 @@ def cmd_camera(args: argparse.Namespace, out: TextIO) -> int:
     camera = open_camera(loaded.lab)
     with camera:
         if args.action == "info":
-            for k, v in camera.identity().as_dict().items():
+            ident = camera.identity().as_dict()
+            if args.json:
+                json.dump({"identity": ident}, out, indent=2)
+                out.write("\n")
+                return 0
+            for k, v in ident.items():
                 if v:
                     print(f"{k:<10} {v}", file=out)
             return 0
@@ -384,8 +439,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_set(p)
     p.set_defaults(handler=cmd_validate)
 
-    p = sub.add_parser("schema", help="print the JSON schema of protocol files")
+    p = sub.add_parser("schema", help="print the JSON schema of protocol (or lab) files")
+    p.add_argument("--lab", action="store_true", help="the schema of lab files")
     p.set_defaults(handler=cmd_schema)
+
+    p = sub.add_parser("protocols", help="list the shipped protocols (labctl run NAME)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_protocols)
+
+    p = sub.add_parser("completion", help="print a shell completion script (bash, zsh)")
+    p.add_argument("shell", choices=SHELLS)
+    p.set_defaults(handler=cmd_completion)
 
     p = sub.add_parser("plan", help="print the timeline a run would follow (no hardware)")
     p.add_argument("protocol", metavar="PROTOCOL")
@@ -412,6 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulated seconds per real second on rigs that talk to emulated devices in "
         "real time (--through-drivers, lab sim-c867) (100)",
     )
+    p.add_argument("--json", action="store_true", help="one summary object on stdout at the end")
+    p.add_argument("--log", metavar="FILE", help="also keep the terminal's lines in FILE")
     _add_set(p)
     p.set_defaults(handler=cmd_run)
 
@@ -445,12 +511,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=["info", "reference", "move", "stop"])
     p.add_argument("angle_deg", nargs="?", type=float, metavar="ANGLE", help="target, degrees")
     p.add_argument("--speed", dest="speed_deg_s", type=float, metavar="DEG_S", default=None)
+    p.add_argument("--json", action="store_true", help="info as one JSON object")
     _add_lab(p)
     p.set_defaults(handler=cmd_stage)
 
     p = sub.add_parser("camera", help="operate the camera: info, capture")
     p.add_argument("action", choices=["info", "capture"])
     p.add_argument("--out", metavar="FILE", help="where capture writes the image")
+    p.add_argument("--json", action="store_true", help="info as one JSON object")
     _add_lab(p)
     p.set_defaults(handler=cmd_camera)
 

@@ -275,3 +275,11 @@ def load_lab(name_or_path: str) -> LoadedLab:
 def is_lab_data(data: dict[str, object]) -> bool:
     """True when parsed TOML looks like a lab file (it has a ``[lab]`` section)."""
     return "lab" in data
+
+
+def lab_json_schema() -> dict[str, object]:
+    """JSON schema of lab files (for editors: ``#:schema ./lab.schema.json`` in taplo)."""
+    schema: dict[str, object] = Lab.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "labctl lab file"
+    return schema

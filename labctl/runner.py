@@ -29,7 +29,7 @@ import sys
 import tempfile
 import threading
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +73,17 @@ class RunRequest:
     through_drivers: bool = False
     time_scale: float = 100.0
     command_line: str = ""
+
+
+@dataclass(frozen=True)
+class RunEnd:
+    """How a run ended, for callers that report it (``labctl run --json``)."""
+
+    path: Path
+    """The run file (it may not exist when the run failed before opening it)."""
+    status: str
+    reason: str
+    exit_code: int
 
 
 class StoreRecorder:
@@ -219,9 +230,17 @@ def _provenance(req: RunRequest, rig: Rig) -> dict[str, Any]:
 
 
 def run_experiment(
-    req: RunRequest, reporter: Reporter, out: TextIO, *, meter_factory: Any = None
+    req: RunRequest,
+    reporter: Reporter,
+    out: TextIO,
+    *,
+    meter_factory: Any = None,
+    on_end: Callable[[RunEnd], None] | None = None,
 ) -> int:
-    """Run ``req``; print the run file's path at the end; return the exit code."""
+    """Run ``req``; print the run file's path at the end; return the exit code.
+
+    ``on_end``, if given, is called once with how the run ended, after the file is closed
+    (not when the run is refused before it starts: that raises a :class:`UserError`)."""
     from labctl.store import DEFAULT_RESERVE_BYTES, check_disk_space, estimate_run_bytes
 
     p = req.protocol.protocol
@@ -239,7 +258,7 @@ def run_experiment(
         through_drivers=req.through_drivers,
         time_scale=req.time_scale,
     )
-    return _run_on_rig(req, rig, run_id, start, expected, reporter, out, meter_factory)
+    return _run_on_rig(req, rig, run_id, start, expected, reporter, out, meter_factory, on_end)
 
 
 def check_output_folder(out_dir: Path) -> None:
@@ -265,6 +284,7 @@ def _run_on_rig(
     reporter: Reporter,
     out: TextIO,
     meter_factory: Any,
+    on_end: Callable[[RunEnd], None] | None = None,
 ) -> int:
     from labctl.estimate_meter import EstimateMeter
     from labctl.store import RunFileError, RunWriter
@@ -340,6 +360,8 @@ def _run_on_rig(
         stage = "stage halted" if halted else "stage stop FAILED: check the stage"
         where = f"; run file {path}" if path.exists() else ""
         print(f"labctl run: {status}: {_one_line(reason)}; {stage}{where}", file=sys.stderr)
+    if on_end is not None:
+        on_end(RunEnd(path, status, reason, code))
     return code
 
 
