@@ -105,7 +105,7 @@ def run_output(out: TextIO, log_path: str | None, as_json: bool) -> Iterator[Run
 
 def run_summary(end: RunEnd) -> dict[str, Any]:
     """The ``labctl run --json`` object: how the run ended and what the file holds."""
-    from labctl.store_reader import open_run
+    from labctl.store import open_run
 
     doc: dict[str, Any] = {
         "run_file": str(end.path) if end.path.exists() else None,
