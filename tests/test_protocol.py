@@ -186,5 +186,10 @@ def test_schedules_are_increasing_and_bounded(
     )
     t = proto.capture_times_s(r)
     assert t.size == frames
-    assert np.all(np.diff(t) >= gap - 1e-9)
+    steps = np.diff(t)
+    assert np.all(steps > 0), steps.min()  # strictly increasing, also with no minimum gap
+    assert np.all(steps >= gap - 1e-9)
     assert t[0] == pytest.approx(first)
+    # Bounded by the record: nothing before the first capture time or after the duration
+    # (frames · gap ≤ 500 s here, far less than any duration drawn).
+    assert t.min() >= first and t.max() <= duration * (1 + 1e-12), (t.min(), t.max())
