@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
+from expected_motion import rest_to_rest_s
 
 from drivers.errors import (
     MotionError,
@@ -27,7 +28,7 @@ from drivers.errors import (
     StageTimeoutError,
 )
 from drivers.pi_c867 import C867Stage, stage_error_for
-from drivers.stage import StageLimits, trapezoid_duration_s
+from drivers.stage import StageLimits
 from labctl.clock import Clock, ScaledClock, VirtualClock
 from simulators.c867 import C867Config, C867Emulator
 from simulators.kinematics import AxisKinematics
@@ -230,8 +231,8 @@ def test_move_protocol_and_duration(
     assert polls[-4:] == [("->", "ONT? 1"), ("<-", "1=1"), ("->", "ERR?"), ("<-", "0")]
     assert {t for d, t in polls[:-4] if d == "->"} == {"ONT? 1", "ERR?"}
     assert {t for d, t in polls[:-4] if d == "<-"} == {"1=0", "0"}
-    expected = trapezoid_duration_s(45, 720, 5000, 5000) + CONFIG.settling_time_s
-    assert expected == pytest.approx(2 * math.sqrt(45 * 5000) / 5000 + 0.02)
+    expected = rest_to_rest_s(45, 720, 5000) + CONFIG.settling_time_s
+    assert expected == pytest.approx(2 * math.sqrt(45 / 5000) + 0.02)  # triangle + settling
     assert expected - 1e-9 <= elapsed <= expected + 0.0101  # one 10 ms poll at most
     assert stage.position_deg() == 45.0 and stage.target_deg() == 45.0
 

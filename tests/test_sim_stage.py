@@ -6,6 +6,7 @@ import math
 import threading
 
 import pytest
+from expected_motion import M660_ACCEL_DEG_S2, rest_to_rest_s
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -18,7 +19,7 @@ from drivers.errors import (
     StageConnectionError,
     StageTimeoutError,
 )
-from drivers.stage import StageLimits, trapezoid_duration_s
+from drivers.stage import StageLimits
 from labctl.clock import VirtualClock
 from simulators.faults import EventCounter, FaultSchedule, StageFaults
 from simulators.kinematics import AxisKinematics
@@ -84,8 +85,7 @@ def test_move_45_deg_at_720_takes_the_trapezoid_time() -> None:
     stage, clock = _ready()
     t0 = clock.now_s()
     stage.move_and_wait(45.0, 720.0)
-    expected = trapezoid_duration_s(45, 720, 5000, 5000)
-    assert expected == pytest.approx(2 * math.sqrt(45 * 5000) / 5000)
+    expected = 2 * math.sqrt(45 / 5000)  # a triangle: 45° < 720²/5000 = 103.7°
     assert clock.now_s() - t0 == pytest.approx(expected, abs=0.0101)
     assert stage.position_deg() == 45.0 and stage.on_target()
     assert stage.target_deg() == 45.0
@@ -104,7 +104,7 @@ def test_any_move_ends_on_target_in_predicted_time(target: float, speed: float) 
     stage, clock = _ready(settling_time_s=0.005)
     t0 = clock.now_s()
     stage.move_and_wait(target, speed)
-    predicted = stage.motion.move_duration_s(target, speed) + 0.005
+    predicted = rest_to_rest_s(target, speed, M660_ACCEL_DEG_S2) + 0.005  # + settling
     assert stage.position_deg() == pytest.approx(target, abs=1e-9)
     assert predicted - 1e-9 <= clock.now_s() - t0 <= predicted + 0.0101
 
