@@ -59,8 +59,7 @@ from drivers.errors import (
 from drivers.stage import Stage
 from labctl.clock import Clock
 from labctl.protocol import LoadedProtocol, capture_times_s
-
-QUALITY_OK = "ok"
+from labctl.quality import Quality
 
 ON_TARGET_TOLERANCE_DEG = 0.01
 """How far from its target an axis at rest may stand, degrees, for a move to be accepted
@@ -95,7 +94,7 @@ class DrumReading:
 
     theta_deg: FloatArray
     sigma_deg: FloatArray
-    quality: tuple[str, ...]
+    quality: tuple[Quality, ...]
 
 
 @dataclass(frozen=True)
@@ -713,7 +712,7 @@ class _WorkItem:
 
 
 def _all_below(reading: DrumReading, limit_deg: float) -> bool:
-    ok = [q == QUALITY_OK for q in reading.quality]
+    ok = [q == Quality.OK for q in reading.quality]
     if not any(ok):
         return False
     th = reading.theta_deg[np.asarray(ok)]

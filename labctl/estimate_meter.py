@@ -18,6 +18,7 @@ from drivers.camera import Frame
 from labctl.engine import Calibration, DrumReading
 from labctl.estimate import DrumTracker, estimate_frame
 from labctl.protocol import Protocol
+from labctl.quality import Quality
 
 
 class EstimateMeter:
@@ -59,7 +60,7 @@ class EstimateMeter:
         est = self.tracker.measure(frame, stage_angle_deg)
         theta = np.full(self.n_drums, np.nan)
         sigma = np.full(self.n_drums, np.nan)
-        quality = ["missing"] * self.n_drums
+        quality = [Quality.MISSING] * self.n_drums
         for d in est.drums:
             if d.index >= self.n_drums:
                 continue
@@ -67,8 +68,8 @@ class EstimateMeter:
                 theta[d.index] = d.theta_deg
                 sigma[d.index] = d.sigma_deg if d.sigma_deg is not None else np.nan
             quality[d.index] = d.quality
-            if d.quality == "ok" and not math.isfinite(theta[d.index]):
-                quality[d.index] = "poor_fit"
+            if d.quality == Quality.OK and not math.isfinite(theta[d.index]):
+                quality[d.index] = Quality.POOR_FIT
         return DrumReading(theta, sigma, tuple(quality))
 
     def count_piles(self, frame: Frame) -> int:
@@ -77,4 +78,4 @@ class EstimateMeter:
         Used while the suspension settles; the run's tracker and roll are left untouched.
         """
         est = estimate_frame(frame, window_fraction=self.tracker.window_fraction)
-        return sum(1 for d in est.drums if d.quality == "ok")
+        return sum(1 for d in est.drums if d.quality == Quality.OK)

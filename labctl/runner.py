@@ -119,9 +119,7 @@ class StoreRecorder:
         stage_deg: float,
         theta_true_deg: FloatArray | None,
     ) -> None:
-        from labctl.store import QUALITY_LABELS
-
-        codes = np.array([QUALITY_LABELS[q] for q in reading.quality], dtype=np.uint8)
+        codes = np.array([q.code for q in reading.quality], dtype=np.uint8)
         with self._lock:
             row = self.writer.record(
                 time_s,

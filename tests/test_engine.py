@@ -19,6 +19,7 @@ from drivers.stage import Stage, StageIdentity, StageLimits
 from labctl.clock import VirtualClock
 from labctl.engine import Calibration, DrumReading, Engine, EngineOptions
 from labctl.protocol import capture_times_s, load_protocol
+from labctl.quality import Quality
 from labctl.report import QuietReporter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -149,7 +150,7 @@ class FakeMeter:
     def measure(self, frame: Frame, stage_angle_deg: float) -> DrumReading:
         tilt = stage_angle_deg - self.base
         th = np.full(3, tilt / (1 + frame.time_s / 1000.0))
-        return DrumReading(th, np.full(3, 0.01), ("ok",) * 3)
+        return DrumReading(th, np.full(3, 0.01), (Quality.OK,) * 3)
 
 
 class ListRecorder:

@@ -44,6 +44,7 @@ from labctl.store._h5tune import file_sizes
 from labctl.store._journal import JournalWriter, decode_line, encode_line
 
 ND = 4
+Q_OK = Quality.OK.code
 PROTOCOL = 'name = "silica 2.06 um"\n[[avalanche]]\ntheta_start_deg = 32.0\n'
 LAB_FILE = '[stage]\nbackend = "sim"\n[camera]\nbackend = "sim"\n'
 GEOMETRY = DrumGeometry((100.0, 300.0, 500.0, 700.0), (200.0, 200.0, 210.0, 190.0), (80.0,) * 4)
@@ -71,7 +72,9 @@ def _rec(i: int) -> dict[str, Any]:
         "raw": _frame(i, 3000 + 97 * i),
         "theta_deg": theta,
         "sigma_deg": np.array([0.1, 0.2, np.nan, 0.15]),
-        "quality": np.array([Quality.OK, Quality.POOR_FIT, Quality.OUT_OF_FRAME, Quality.OK]),
+        "quality": np.array(
+            [q.code for q in (Quality.OK, Quality.POOR_FIT, Quality.OUT_OF_FRAME, Quality.OK)]
+        ),
         "theta_true_deg": theta + 0.02,
         "stage_deg": 32.0 - 0.001 * i,
         "seq": 10 + i,

@@ -52,7 +52,8 @@ from labctl.analysis.heatmap import HeatMap, heat_map
 from labctl.analysis.onset import AvalancheOnsets, OnsetFit, avalanche_onsets
 from labctl.errors import UserError
 from labctl.protocol import Protocol, pile_model, validate_data
-from labctl.store import Avalanche, Quality, RunFile, open_run
+from labctl.quality import Quality
+from labctl.store import Avalanche, RunFile, open_run
 
 FloatArray = NDArray[np.float64]
 
@@ -176,7 +177,7 @@ def read_protocol(run: RunFile) -> Protocol:
 
 
 def _ok_theta(av: Avalanche) -> FloatArray:
-    return np.asarray(np.where(av.quality == Quality.OK, av.theta_deg, np.nan), dtype=float)
+    return np.asarray(np.where(av.quality == Quality.OK.code, av.theta_deg, np.nan), dtype=float)
 
 
 def _time_to_flat(t: FloatArray, theta: FloatArray, threshold_deg: float) -> float | None:

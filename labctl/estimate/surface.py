@@ -79,11 +79,12 @@ from labctl.estimate.fit import (
     row_robust_scale,
 )
 from labctl.estimate.image import FloatImage, Floats, check_image, grey_region
+from labctl.quality import Quality
 
-OK = "ok"
-SUSPENSION = "suspension"
-OUT_OF_FRAME = "out_of_frame"
-POOR_FIT = "poor_fit"
+OK = Quality.OK
+SUSPENSION = Quality.SUSPENSION
+OUT_OF_FRAME = Quality.OUT_OF_FRAME
+POOR_FIT = Quality.POOR_FIT
 QUALITIES = (OK, SUSPENSION, OUT_OF_FRAME, POOR_FIT)
 
 #: Fits with σθ above this are flagged ``poor_fit``, degrees.
@@ -112,7 +113,7 @@ class SurfaceFit:
 
     theta_image_deg: float | None
     sigma_deg: float | None
-    quality: str
+    quality: Quality
     offset_px: float | None = None
     n_points: int = 0
     inlier_fraction: float = 0.0
@@ -564,12 +565,12 @@ def _block_mean(stack: FloatImage, k: int, exact32: bool) -> FloatImage:
 
 def _coarse_all(
     stack: FloatImage, plan: _Plan, work: list[_Work], exact32: bool
-) -> dict[int, _Coarse | tuple[str, str, float]]:
+) -> dict[int, _Coarse | tuple[Quality, str, float]]:
     """Step 1 for every drum of the batch: coarse line, or (quality, reason, η).
 
     ``exact32``: the regions hold integers of at most 16 bits (see :func:`_block_mean`).
     """
-    out: dict[int, _Coarse | tuple[str, str, float]] = {}
+    out: dict[int, _Coarse | tuple[Quality, str, float]] = {}
     for few in np.flatnonzero(plan.few_cells):
         out[int(few)] = (POOR_FIT, "too little of the drum interior is visible", math.nan)
     for g in plan.groups:
@@ -637,7 +638,7 @@ class _Chord:
     view_h: int  # rows of the profile view
 
 
-def _chord(wk: _Work, window_fraction: float) -> _Chord | tuple[str, str]:
+def _chord(wk: _Work, window_fraction: float) -> _Chord | tuple[Quality, str]:
     """Where the chord's central window lies, or why it cannot be measured."""
     assert wk.line is not None
     cx, cy, r = wk.lcx, wk.lcy, wk.r
@@ -680,10 +681,10 @@ def _profile_steps(ch: _Chord, h_slot: int, w_slot: int) -> tuple[int, int, int]
 
 def _fine_all(
     stack: FloatImage, work: list[_Work], window_fraction: float
-) -> dict[int, _Fine | tuple[str, str]]:
+) -> dict[int, _Fine | tuple[Quality, str]]:
     """Steps 2–4 for every drum in ``work`` (each at its current line, half band and level
     width), by slot: the sub-pixel chord, or (quality, reason)."""
-    out: dict[int, _Fine | tuple[str, str]] = {}
+    out: dict[int, _Fine | tuple[Quality, str]] = {}
     chords: list[_Chord] = []
     for wk in work:
         ch = _chord(wk, window_fraction)
@@ -699,7 +700,7 @@ def _fine_all(
 
 
 def _profiles(
-    stack: FloatImage, chords: list[_Chord], out: dict[int, _Fine | tuple[str, str]]
+    stack: FloatImage, chords: list[_Chord], out: dict[int, _Fine | tuple[Quality, str]]
 ) -> None:
     """Read, normalise and fit the surface profiles of ``chords`` (results into ``out``)."""
     n = len(chords)
@@ -1093,7 +1094,7 @@ def _measure_batch(
 
 
 def _result(
-    wk: _Work, theta: float | None, sigma: float | None, quality: str, reason: str
+    wk: _Work, theta: float | None, sigma: float | None, quality: Quality, reason: str
 ) -> SurfaceFit:
     """The measurement of ``wk`` as reported, with θ and σ (degrees) as given."""
     final, coarse = wk.fine, wk.coarse

@@ -45,6 +45,7 @@ from labctl.estimate.surface import (
     measure_surface,
     measure_surfaces,
 )
+from labctl.quality import Quality
 
 FrameLike = NDArray[Any] | Frame
 
@@ -97,7 +98,7 @@ class DrumEstimate:
     radius_px: float
     theta_deg: float | None
     sigma_deg: float | None
-    quality: str
+    quality: Quality
     theta_image_deg: float | None = None
     reason: str = ""
 
@@ -135,7 +136,7 @@ class FrameEstimate:
             dtype=np.float64,
         )
 
-    def qualities(self) -> tuple[str, ...]:
+    def qualities(self) -> tuple[Quality, ...]:
         """Quality flag of every drum in index order."""
         return tuple(d.quality for d in self.drums)
 

@@ -37,8 +37,8 @@ row; ``mark_failed(path, reason, keep_original=True)`` (explicit, never automati
 it into a fresh file closed as ``"failed"`` with a reason, and keeps the crashed original in
 the side folder. Disk space: :func:`estimate_run_bytes`, :func:`check_disk_space`; a full
 disk during a run raises :class:`DiskSpaceError` after the file is closed consistently.
-Provenance: :func:`collect_provenance`. Quality codes (:class:`Quality`): 0 ok,
-1 suspension, 2 out_of_frame, 3 poor_fit, 4 missing.
+Provenance: :func:`collect_provenance`. Quality codes (:class:`labctl.quality.Quality`, ``.code``):
+0 ok, 1 suspension, 2 out_of_frame, 3 poor_fit, 4 missing.
 
 Crash safety. ``record`` returns only after the frame and its θ are on disk: the journal line
 is appended and fsynced, the HDF5 data is flushed and fsynced, then the committed-row
@@ -84,13 +84,12 @@ split, so a kill in the middle of a flush cannot detach anything already committ
 The writer is not thread-safe: one thread (the engine's) owns a ``RunWriter``.
 """
 
+from labctl.quality import Quality
 from labctl.store._disk import DEFAULT_RESERVE_BYTES, check_disk_space, estimate_run_bytes
 from labctl.store._journal import Journal, read_journal
 from labctl.store._layout import (
-    QUALITY_LABELS,
     DiskSpaceError,
     DrumGeometry,
-    Quality,
     RunFileError,
     RunStatus,
 )
@@ -101,7 +100,6 @@ from labctl.store._writer import RunWriter, WriterStats
 
 __all__ = [
     "DEFAULT_RESERVE_BYTES",
-    "QUALITY_LABELS",
     "Avalanche",
     "DiskSpaceError",
     "DrumGeometry",

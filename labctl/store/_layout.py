@@ -8,7 +8,6 @@ y downwards, pixels); angles are degrees; times are seconds.
 
 from __future__ import annotations
 
-import enum
 import math
 import os
 import re
@@ -54,32 +53,6 @@ class RunFileError(Exception):
 class DiskSpaceError(RunFileError):
     """The output folder cannot hold the run (checked up front), or it filled up while
     recording; the message says what the file holds now."""
-
-
-class Quality(enum.IntEnum):
-    """Per drum and frame quality of a θ estimate, stored as an HDF5 enum of uint8.
-
-    * ``OK`` (0): θ measured normally.
-    * ``SUSPENSION`` (1): grains in suspension hide the free surface; θ is NaN or unreliable.
-    * ``OUT_OF_FRAME`` (2): the drum is not wholly inside the image; θ is NaN.
-    * ``POOR_FIT`` (3): the surface fit failed its quality criteria (inliers, residual);
-      θ may be present but should not be trusted.
-    * ``MISSING`` (4): no estimate for this drum in this frame (no frame, undecodable...).
-    """
-
-    OK = 0
-    SUSPENSION = 1
-    OUT_OF_FRAME = 2
-    POOR_FIT = 3
-    MISSING = 4
-
-    @property
-    def label(self) -> str:
-        """The lower-case name used in files and JSON, e.g. ``"out_of_frame"``."""
-        return self.name.lower()
-
-
-QUALITY_LABELS: dict[str, int] = {q.label: int(q) for q in Quality}
 
 
 def run_file_path(out_dir: str | os.PathLike[str], run_id: str) -> Path:

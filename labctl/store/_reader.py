@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
+from labctl.quality import Quality
 from labctl.store._journal import Journal, read_journal
 from labctl.store._layout import (
     ALL_STATUSES,
@@ -42,7 +43,6 @@ from labctl.store._layout import (
     STAGE,
     THETA,
     DrumGeometry,
-    Quality,
     RunFileError,
     avalanche_name,
     run_dir_path,
@@ -135,7 +135,7 @@ class Avalanche:
     def quality_counts(self) -> dict[str, int]:
         """How many (frame, drum) cells carry each quality label."""
         counts = np.bincount(self.quality.ravel(), minlength=len(Quality))
-        return {q.label: int(counts[int(q)]) for q in Quality}
+        return {q.value: int(counts[q.code]) for q in Quality}
 
     def summary_dict(self) -> dict[str, Any]:
         last = self.theta_deg[-1] if self.n_frames else np.array([])

@@ -22,6 +22,7 @@ from h5py import h5f, h5p, h5s, h5t
 from numpy.typing import ArrayLike, NDArray
 
 from labctl import __version__
+from labctl.quality import QUALITY_CODES, Quality
 from labctl.store._disk import (
     DEFAULT_RESERVE_BYTES,
     DISK_FULL_ERRNOS,
@@ -46,7 +47,6 @@ from labctl.store._layout import (
     PROTOCOL,
     PROVENANCE,
     PROVENANCE_JSON,
-    QUALITY_LABELS,
     RESERVE_NAME,
     SIMULATION,
     STAGE,
@@ -54,7 +54,6 @@ from labctl.store._layout import (
     THETA_MAP,
     DiskSpaceError,
     DrumGeometry,
-    Quality,
     RunFileError,
     RunStatus,
     as_drum_geometry,
@@ -74,7 +73,7 @@ _T = TypeVar("_T")
 
 _STR = h5py.string_dtype()
 _VLEN_U8 = h5py.vlen_dtype(np.uint8)
-_QUALITY_DTYPE = h5py.enum_dtype(QUALITY_LABELS, basetype=np.uint8)
+_QUALITY_DTYPE = h5py.enum_dtype(QUALITY_CODES, basetype=np.uint8)
 _CHUNK_CACHE_BYTES = 1 << 20
 """Per-dataset chunk cache; set explicitly because HDF5 2.0 changed the default."""
 _ROWS_1D = 256
@@ -576,7 +575,7 @@ class RunWriter:
         if np.any(sigma < 0):
             raise ValueError("sigma_deg must be >= 0 (or NaN)")
         q = self._quality(quality)
-        bad = np.flatnonzero((q == Quality.OK) & ~np.isfinite(theta))
+        bad = np.flatnonzero((q == Quality.OK.code) & ~np.isfinite(theta))
         if bad.size:
             raise ValueError(
                 f"drum(s) {[int(i) + 1 for i in bad]} have quality 'ok' but θ is NaN; "
@@ -724,8 +723,8 @@ class RunWriter:
         a = np.asarray(quality)
         if a.shape != (self.n_drums,):
             raise ValueError(f"quality must have {self.n_drums} codes, got shape {a.shape}")
-        if a.dtype.kind not in "iu" or np.any(a < 0) or np.any(a > max(Quality)):
-            raise ValueError(f"quality codes must be among {dict(QUALITY_LABELS)}, got {a}")
+        if a.dtype.kind not in "iu" or np.any(a < 0) or np.any(a > max(QUALITY_CODES.values())):
+            raise ValueError(f"quality codes must be among {QUALITY_CODES}, got {a}")
         return np.ascontiguousarray(a, dtype=np.uint8)
 
     def _guarded(self, what: str, action: Callable[[], _T]) -> _T:
@@ -851,9 +850,9 @@ class RunWriter:
             ds.attrs["long_name"] = long_name
             cols[key] = _Column(ds)
         th["theta_deg"].attrs["sign_convention"] = _THETA_SIGN
-        qd = _grow(th, "quality", _QUALITY_DTYPE, (nd,), _ROWS_2D, fillvalue=Quality.MISSING)
-        qd.attrs["flag_values"] = np.array([int(q) for q in Quality], dtype=np.uint8)
-        qd.attrs["flag_meanings"] = " ".join(q.label for q in Quality)
+        qd = _grow(th, "quality", _QUALITY_DTYPE, (nd,), _ROWS_2D, fillvalue=Quality.MISSING.code)
+        qd.attrs["flag_values"] = np.array(list(QUALITY_CODES.values()), dtype=np.uint8)
+        qd.attrs["flag_meanings"] = " ".join(QUALITY_CODES)
         qd.attrs["long_name"] = "quality of θ per drum and frame"
         cols["quality"] = _Column(qd, typed_memory=True)
         for k, dname in enumerate(drums):
