@@ -92,17 +92,40 @@ def _quiet(emu: C867Emulator, mark: int, window_s: float = 0.05) -> bool:
     return not emu.wait_for(lambda log: len(log) > mark, window_s)
 
 
+def _is_query(line: str) -> bool:
+    return line.split()[0].endswith("?")
+
+
+def assert_driver_protocol(received: list[str], driver_lines: list[str]) -> None:
+    """The lines the driver itself asks for reached the controller in this order, each
+    command was followed by an error check, and whatever else was sent is a query.
+
+    pipython adds queries of its own (``CSV?`` at open, ``HPA?`` before a parameter query,
+    ``*IDN?`` before FRF, an ``ERR?`` after every line); which and how many depend on its
+    version, so they are tolerated but may never change the controller's state.
+    """
+    extra: list[str] = []
+    i = 0
+    for line in received:
+        if i < len(driver_lines) and line == driver_lines[i]:
+            i += 1
+        else:
+            extra.append(line)
+    assert i == len(driver_lines), (driver_lines[i:], received)
+    assert all(_is_query(line) for line in extra), extra
+    for k, line in enumerate(received):
+        if not _is_query(line):
+            assert received[k + 1 : k + 2] == ["ERR?"], (line, received)
+
+
 # -- connect reads, make_ready prepares ------------------------------------------------------
 CONNECT_LINES = [
-    "CSV?", "ERR?",  # pipython: GCS version -> GCS2Device
-    "ERR?",  # driver: resynchronise, clear the error register
-    "*IDN?", "ERR?", "CST? 1", "ERR?",
-    "TMN? 1", "ERR?", "TMX? 1", "ERR?", "VEL? 1", "ERR?",
-    "SPA? 1 10", "ERR?", "HPA?", "ERR?",  # pipython fetches HPA? for the type
-    "ACC? 1", "ERR?", "DEC? 1", "ERR?",
-    "SVO? 1", "ERR?", "FRF? 1", "ERR?",
+    "ERR?",  # resynchronise, clear the error register
+    "*IDN?", "CST? 1",  # which controller and stage
+    "TMN? 1", "TMX? 1", "VEL? 1", "SPA? 1 10", "ACC? 1", "DEC? 1",  # its limits
+    "SVO? 1", "FRF? 1",  # its state
 ]  # fmt: skip
-"""Everything a connect sends: queries only."""
+"""What the driver asks on connect: queries only."""
 
 
 def test_connect_only_reads(emu: C867Emulator, clock: VirtualClock) -> None:
@@ -110,8 +133,8 @@ def test_connect_only_reads(emu: C867Emulator, clock: VirtualClock) -> None:
         min_deg=-10, max_deg=10, acceleration_deg_s2=2000, deceleration_deg_s2=3000
     )
     with _stage(emu.slave_path, clock, limits=limits) as stage:
-        assert emu.received() == CONNECT_LINES
-        assert all(line.split()[0].endswith("?") for line in emu.received())
+        assert_driver_protocol(emu.received(), CONNECT_LINES)
+        assert all(_is_query(line) for line in emu.received())
         assert not emu.controller.servo_on and not emu.controller.referenced
         ident = stage.identity()
         assert (ident.backend, ident.model, ident.serial, ident.firmware, ident.stage) == (
@@ -129,7 +152,8 @@ def test_connect_only_reads(emu: C867Emulator, clock: VirtualClock) -> None:
     # A reconnect reads the same again and still changes nothing.
     mark = emu.log_mark()
     with _stage(emu.slave_path, clock, limits=limits):
-        assert emu.received(mark) == CONNECT_LINES
+        assert_driver_protocol(emu.received(mark), CONNECT_LINES)
+        assert all(_is_query(line) for line in emu.received(mark))
     assert not emu.controller.servo_on and not emu.controller.referenced
 
 
@@ -143,19 +167,18 @@ def test_make_ready_protocol(emu: C867Emulator, clock: VirtualClock, kin: AxisKi
         ready = stage.make_ready(notify=notes.append)
         rx = emu.received(mark)
         head = [
-            "RON? 1", "ERR?",
-            "ACC 1 2000", "ERR?", "DEC 1 3000", "ERR?",  # the lab's ramp
-            "SVO? 1", "ERR?", "SVO 1 1", "ERR?", "FRF? 1", "ERR?",
-            "POS? 1", "ERR?",  # for the notice before the reference move
-            "*IDN?", "ERR?",  # pipython looks up the device name on FRF
-            "FRF 1", "ERR?",
+            "RON? 1",
+            "ACC 1 2000", "DEC 1 3000",  # the lab's ramp
+            "SVO? 1", "SVO 1 1", "FRF? 1",
+            "POS? 1",  # for the notice before the reference move
+            "FRF 1",
         ]  # fmt: skip
-        assert rx[: len(head)] == head
-        polls = rx[len(head) : -2]
-        assert set(polls) == {"FRF? 1", "ERR?"} and len(polls) % 2 == 0
-        # Polled every 10 ms of clock until the 0.05 s reference ended, then verified once.
-        assert 7 <= len(polls) // 2 <= 9
-        assert rx[-2:] == ["POS? 1", "ERR?"]
+        assert_driver_protocol(rx, [*head, "POS? 1"])
+        # After FRF: polled every 10 ms of clock until the 0.05 s reference ended, then
+        # verified once, then the position read.
+        after = [line for line in rx[rx.index("FRF 1") + 1 :] if line != "ERR?"]
+        assert after[-1] == "POS? 1" and set(after[:-1]) == {"FRF? 1"}
+        assert 7 <= len(after) - 1 <= 9
         assert (kin.accel_deg_s2, kin.decel_deg_s2) == (2000.0, 3000.0)
         assert emu.controller.servo_on and emu.controller.referenced
         assert ready.referenced_now and not ready.servo_was_on and not ready.was_referenced
