@@ -156,6 +156,11 @@ class SimCamera(Camera):
         """Capture attempts so far, failed ones included."""
         return self.counter.count("capture")
 
+    @property
+    def frames_served(self) -> int:
+        """Frames delivered so far (captures that returned a frame; seq 0 … this − 1)."""
+        return self._seq
+
     def identity(self) -> CameraIdentity:
         """Backend ``sim``, model ``Simulated D7100``, with the render scale as extra."""
         return CameraIdentity(

@@ -26,6 +26,7 @@ from labctl.cli import main
 from labctl.errors import InvalidFileError
 from labctl.lab import load_lab
 from labctl.store import open_run
+from simulators.sim_camera import SimCamera
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")
@@ -66,7 +67,16 @@ def run_lab(
     argv = ["run", PROTOCOL, "--lab", str(lab), "--out", str(out_dir), "--time-scale", "50"]
     for item in [*QUICK, *extra]:
         argv += ["--set", item]
-    code = main(argv, out=io.StringIO())
+    cameras: list[SimCamera] = []  # the simulated cameras the run builds, for their counts
+    real_init = SimCamera.__init__
+
+    def init(camera: SimCamera, *args: Any, **kwargs: Any) -> None:
+        real_init(camera, *args, **kwargs)
+        cameras.append(camera)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SimCamera, "__init__", init)
+        code = main(argv, out=io.StringIO())
     err = capsys.readouterr().err
     (path,) = out_dir.glob("*.h5")
     side = out_dir / path.stem
@@ -76,6 +86,7 @@ def run_lab(
         assert end.step == "end"
         captured, recorded = map(int, re.findall(r"captured (\d+), recorded (\d+)", end.message)[0])
         report = run.verify()
+        rows_seq = [int(s) for av in run.avalanches for s in av.seq]
         assert report.ok, report
         return {
             "code": code,
@@ -85,6 +96,9 @@ def run_lab(
             "frames": run.n_frames,
             "captured": captured,
             "recorded": recorded,
+            "served": sum(c.frames_served for c in cameras),
+            "avalanches": len(run.avalanches),
+            "rows_seq": rows_seq,
             "events": [f"{e.step}: {e.message}" for e in run.events],
             "end": end.message,
             "log": [json.loads(x) for x in log_path.read_text().splitlines()]
@@ -95,6 +109,11 @@ def run_lab(
 
 
 def assert_nothing_lost(got: dict[str, Any]) -> None:
+    """Every frame the simulated camera served (by its own count) is a row of the run file,
+    except one zero frame per avalanche; the engine's end message agrees."""
+    served, rows = got["served"], got["rows_seq"]
+    assert len(rows) == got["frames"] == served - got["avalanches"], (served, rows, got["end"])
+    assert len(set(rows)) == len(rows) and all(0 <= s < served for s in rows), rows
     assert got["captured"] == got["recorded"] == got["frames"], got["end"]
     assert not got["crash"]
 
