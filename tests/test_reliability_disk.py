@@ -16,6 +16,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -25,10 +26,8 @@ from typing import NoReturn
 
 import pytest
 
-from labctl.lab import load_lab
-from labctl.plan import frame_bytes_estimate
 from labctl.protocol import load_protocol
-from labctl.store import DEFAULT_RESERVE_BYTES, estimate_run_bytes, open_run
+from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")
@@ -102,19 +101,48 @@ def test_read_only_output_is_refused_before_the_run(
         assert_refused_before_start(res, "cannot write run files there (Read-only file system)")
 
 
+@pytest.fixture(scope="module")
+def sim_c867_frame_bytes(tmp_path_factory: pytest.TempPathFactory) -> tuple[float, float]:
+    """(JPEG bytes per frame, run-file bytes per frame) of a real 6-frame sim-c867 run: the
+    frames' bytes as read back, and the run file plus its side folder on disk."""
+    out = tmp_path_factory.mktemp("measure")
+    short = ["--set", "sediment.duration_s=40", "--set", "record.frames=6"]
+    short += ["--set", "record.duration_s=30", "--set", "record.min_interval_s=2"]
+    res = labctl_run(out, "--lab", "sim-c867", "--time-scale", "50", *short)
+    assert res.returncode == 0, res.stderr
+    (path,) = out.glob("*.h5")
+    with open_run(path) as run:
+        n = run.n_frames
+        jpeg_bytes = sum(len(raw) for av in run.avalanches for raw in av.frames())
+    disk_bytes = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    assert n == 6
+    return jpeg_bytes / n, disk_bytes / n
+
+
 def test_output_too_small_for_the_plan_is_refused_before_the_run(
-    tmp_path: Path, tmpfs: Callable[..., contextlib.AbstractContextManager[Path]]
+    tmp_path: Path,
+    tmpfs: Callable[..., contextlib.AbstractContextManager[Path]],
+    sim_c867_frame_bytes: tuple[float, float],
 ) -> None:
-    lab = load_lab("sim-c867").lab
-    p = load_protocol(PROTOCOL).protocol
-    frame_bytes = frame_bytes_estimate(p.camera.image_quality, True, lab.sim.render_scale)
-    needed = estimate_run_bytes(p.record.frames + 1, frame_bytes, p.drum.count)
-    needed += DEFAULT_RESERVE_BYTES
+    jpeg_per_frame, disk_per_frame = sim_c867_frame_bytes
+    frames = load_protocol(PROTOCOL).protocol.record.frames + 1  # the zero frame too
+    # What the planned run really writes, from the measured frames: far more than 24 MiB.
+    real_lower, real_upper = frames * jpeg_per_frame, frames * disk_per_frame
+    assert real_lower > 24 * 2**20
     with tmpfs(tmp_path / "small", "24m") as out:
         res = labctl_run(out, "--lab", "sim-c867")  # the shipped 400 frames
-        assert_refused_before_start(res, f"the planned run needs {needed / 1e9:.3f} GB but only")
-        assert "GB are free; free space or choose another output folder" in res.stderr
+        assert_refused_before_start(res, "the planned run needs ")
+        fs = os.statvfs(out)
+        free = fs.f_bavail * fs.f_frsize
         assert list(out.iterdir()) == []
+    found = re.search(r"needs (\d+\.\d{3}) GB but only (\d+\.\d{3}) GB are free", res.stderr)
+    assert found is not None, res.stderr
+    needed_gb, free_gb = map(float, found.groups())
+    assert free_gb == pytest.approx(free / 1e9, abs=0.0011)  # the tmpfs, as the OS counts it
+    # The plan's need covers the real frames and is not wildly more than the real run
+    # (plus the disk reserve kept back while recording, 16 MiB).
+    assert real_lower / 1e9 - 0.0005 <= needed_gb <= (1.5 * real_upper + 16 * 2**20) / 1e9
+    assert "GB are free; free space or choose another output folder" in res.stderr
 
 
 def fill(folder: Path) -> int:
