@@ -140,7 +140,7 @@ def cmd_completion(args: argparse.Namespace, out: TextIO) -> int:
 
 def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.catalog import resolve_protocol
-    from labctl.plan import format_plan, frame_bytes_estimate, make_plan
+    from labctl.plan import RigTiming, format_plan, frame_bytes_estimate, make_plan
     from labctl.protocol import load_protocol
 
     p = load_protocol(resolve_protocol(args.protocol), args.overrides).protocol
@@ -148,7 +148,7 @@ def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     frame_bytes = frame_bytes_estimate(
         p.camera.image_quality, lab.lab.simulated, lab.lab.sim.render_scale
     )
-    plan = make_plan(p, lab.lab.stage.limits(), frame_bytes)
+    plan = make_plan(p, RigTiming.for_lab(lab.lab), frame_bytes)
     start = dt.datetime.now().astimezone()
     if args.json:
         doc = plan.as_dict(start)

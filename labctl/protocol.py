@@ -473,13 +473,15 @@ def derived(p: Protocol) -> dict[str, float]:
     }
 
 
-def capture_times_s(r: Record) -> NDArray[np.float64]:
+def capture_times_s(r: Record, min_interval_s: float | None = None) -> NDArray[np.float64]:
     """Capture times after the tilt, s: log- or linearly spaced from ``first_s`` to the
-    duration, never closer than ``min_interval_s`` (early log captures are pushed later)."""
+    duration, never closer than ``min_interval_s`` (the record's unless given; early log
+    captures are pushed later)."""
+    spacing_s = r.min_interval_s if min_interval_s is None else min_interval_s
     if r.schedule == "log":
         t = np.geomspace(r.first_s, r.duration_s, r.frames)
     else:
         t = np.linspace(r.first_s, r.duration_s, r.frames)
     # t'_i = max_{j<=i} (t_j + (i - j)·m): the running maximum, vectorised.
-    steps = np.arange(t.size) * r.min_interval_s
+    steps = np.arange(t.size) * spacing_s
     return np.asarray(np.maximum.accumulate(t - steps) + steps, dtype=np.float64)

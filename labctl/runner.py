@@ -285,6 +285,7 @@ def _run_on_rig(
     on_end: Callable[[RunEnd], None] | None = None,
 ) -> int:
     from labctl.estimate_meter import EstimateMeter
+    from labctl.plan import RigTiming, make_plan
     from labctl.store import RunFileError, RunWriter
 
     p = req.protocol.protocol
@@ -317,6 +318,7 @@ def _run_on_rig(
                 reporter,
                 wall_start_utc=start,
                 truth=rig.truth,
+                plan=make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req)),
             )
             signals.engine = engine
             outcome = engine.run()

@@ -1,0 +1,87 @@
+"""The camera as the engine uses it: gaps instead of failures, reconnects, retries.
+
+A capture that fails leaves a gap (an event with its cause) and the run goes on; a camera
+that went away is reconnected (and configured again) before the next capture. The run fails
+only after ``max_consecutive_capture_failures`` in a row of a connected camera, or a camera
+away for longer than ``camera_reconnect_timeout_s``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from drivers.camera import Camera, CameraSettings, Frame
+from drivers.errors import CameraDisconnectedError, CameraError
+from labctl.clock import Clock
+from labctl.engine._halt import Halt
+from labctl.engine._interfaces import EngineOptions
+
+
+class CameraPolicy:
+    """``camera`` with the engine's gap and reconnect rules; ``event`` writes the run
+    file's events."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        clock: Clock,
+        halt: Halt,
+        event: Callable[[str], None],
+        options: EngineOptions,
+    ) -> None:
+        self.camera = camera
+        self.clock = clock
+        self.halt = halt
+        self._event = event
+        self.options = options
+        self.settings = CameraSettings()
+        self._lost = False
+        self._lost_at_s = 0.0
+
+    def connect(self, settings: CameraSettings) -> None:
+        """Open the session and apply ``settings`` (kept for reconnects)."""
+        self.camera.connect()
+        self.settings = settings
+        self.camera.configure(settings)
+
+    def capture(self) -> Frame:
+        """One capture; a camera that went away is reconnected (and configured) first."""
+        if self._lost:
+            self.camera.connect()
+            self.camera.configure(self.settings)
+            self._lost = False
+            self._event("camera reconnected and configured")
+        try:
+            return self.camera.capture()
+        except CameraDisconnectedError:
+            if not self._lost:
+                self._lost = True
+                self._lost_at_s = self.clock.now_s()
+            raise
+
+    def failed(self, what: str, exc: CameraError, failures: int) -> int:
+        """Log a failed capture; return the failures in a row, or raise ``exc`` when the
+        run cannot go on."""
+        code = "" if exc.code is None else f" {exc.code}"
+        self._event(f"{what} failed, gap recorded: {type(exc).__name__}{code}: {exc}")
+        failures += 1
+        o = self.options
+        if failures < o.max_consecutive_capture_failures:
+            return failures
+        if self._lost:
+            away_s = self.clock.now_s() - self._lost_at_s
+            if away_s < o.camera_reconnect_timeout_s:
+                return failures
+        raise exc
+
+    def capture_with_retries(self, what: str) -> Frame:
+        """A frame outside the record schedule (zero, watch), tried until it comes (with
+        ``capture_retry_wait_s`` between attempts) or the camera is given up."""
+        failures = 0
+        while True:
+            self.halt.checkpoint()
+            try:
+                return self.capture()
+            except CameraError as exc:
+                failures = self.failed(f"{what} attempt {failures + 1}", exc, failures)
+            self.halt.sleep_until(self.clock.now_s() + self.options.capture_retry_wait_s)

@@ -1,0 +1,133 @@
+"""The plan is the run: the steps `labctl plan` prints are the steps the engine executes,
+with the durations the simulated rig really takes (within 2 %, every step)."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import pytest
+
+from labctl.cli import main
+from labctl.clock import VirtualClock
+from labctl.engine import Engine, EngineOptions
+from labctl.lab import load_lab
+from labctl.plan import RigTiming, make_plan, plan_steps, record_frame_times_s
+from labctl.protocol import load_protocol
+from labctl.steps import Finish, MakeReady, Step, Stir, build_steps, remaining_steps
+from labctl.store import open_run
+from tests.test_engine import FakeCamera, FakeMeter, FakeStage, ListRecorder, StepLog
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTOCOL = str(ROOT / "protocols" / "silica-2.68um.toml")
+SERIES = [
+    "--set",
+    "tilt.theta_start_deg=[10, -12]",
+    "--set",
+    "sediment.watch=true",
+    "--set",
+    "sediment.watch_interval_s=100",
+    "--set",
+    "record.frames=12",
+    "--set",
+    "record.duration_s=2000",
+]
+DONE = re.compile(r"done in ([0-9.]+) s \(planned ([0-9.]+) s\)")
+
+
+def run_cli(*argv: str) -> tuple[int, str]:
+    out = io.StringIO()
+    code = main(list(argv), out=out)
+    return code, out.getvalue()
+
+
+def test_planned_step_durations_match_the_simulated_run(tmp_path: Path) -> None:
+    code, text = run_cli("plan", PROTOCOL, "--lab", "sim", "--json", *SERIES)
+    assert code == 0, text
+    planned = [(s["step"], s["duration_s"]) for s in json.loads(text)["steps"]]
+    code, text = run_cli("run", PROTOCOL, "--lab", "sim", "--out", str(tmp_path), *SERIES)
+    assert code == 0, text
+    (path,) = tmp_path.glob("*.h5")
+    with open_run(path) as run:
+        logged = [
+            (e.step, float(m.group(1)))
+            for e in run.events
+            if (m := DONE.fullmatch(e.message)) is not None
+        ]
+    assert [name for name, _ in logged] == [name for name, _ in planned]
+    for (name, want), (_, got) in zip(planned, logged, strict=True):
+        assert got == pytest.approx(want, rel=0.02, abs=1e-9), name
+    # The steps where a plan that ignores the stage's history goes wrong: the second stir
+    # first turns back from the first tilt, the finish unwinds what is left.
+    by_name = [d for n, d in planned if n == "stir"]
+    assert by_name[1] > by_name[0]
+    assert planned[-1] == ("finish", pytest.approx(0.16, abs=0.011))
+
+
+def test_the_finish_unwinds_the_stir_turns() -> None:
+    lab = load_lab("sim").lab
+    p = load_protocol(PROTOCOL).protocol
+    plan = make_plan(p, RigTiming.for_lab(lab), 1)
+    finish = plan.steps[-1]
+    assert finish.name == "finish"
+    # 3 turns + 15° = 1095° back at the default 90°/s (ramps of 5000°/s² included).
+    assert finish.duration_s == pytest.approx(1095 / 90 + 90 / 5000, abs=0.011)
+
+
+def test_captures_wait_for_the_camera() -> None:
+    # Scheduled every 0.5 s, a 1.5 s camera takes them back to back, then catches up.
+    got = record_frame_times_s([0.2, 0.7, 1.2, 1.7, 10.0], 1.5)
+    assert got == pytest.approx((0.2, 1.7, 3.2, 4.7, 10.0))
+
+
+def fake_engine(steps: Sequence[Step]) -> tuple[Engine, FakeStage, StepLog]:
+    loaded = load_protocol(PROTOCOL, ["record.frames=5", "record.duration_s=100"])
+    clock = VirtualClock()
+    stage = FakeStage(clock)
+    plan = make_plan(loaded.protocol, RigTiming(stage.motion, 0.0, 0.0), 1, steps=steps)
+    rep = StepLog()
+    eng = Engine(
+        loaded,
+        stage,
+        FakeCamera(clock, stage),
+        clock,
+        FakeMeter(clock),
+        ListRecorder(),
+        rep,
+        EngineOptions(queue_size=4),
+        plan=plan,
+    )
+    return eng, stage, rep
+
+
+def test_the_engine_executes_the_planned_steps_and_nothing_else() -> None:
+    p = load_protocol(PROTOCOL, ["tilt.theta_start_deg=[10, 20]"]).protocol
+    steps = build_steps(p)
+    eng, _, rep = fake_engine(steps)
+    eng.run()
+    assert [name for _, name in rep.steps] == [s.name for s in steps]
+    assert [a for a, _ in rep.steps] == [s.avalanche for s in steps]
+
+
+def test_the_remaining_steps_resume_at_an_avalanche() -> None:
+    p = load_protocol(PROTOCOL, ["tilt.theta_start_deg=[10, 20]"]).protocol
+    steps = build_steps(p)
+    second = next(i for i, s in enumerate(steps) if isinstance(s, Stir) and s.avalanche == 2)
+    rest = remaining_steps(steps, second)
+    assert isinstance(rest[0], MakeReady) and isinstance(rest[-1], Finish)
+    eng, stage, rep = fake_engine(rest)
+    eng.run()
+    assert rep.steps[1:] == [(2, n) for n in ("stir", "sediment", "zero", "tilt", "record")] + [
+        (None, "finish")
+    ]
+    # From the origin the second avalanche goes to its base (3 turns) and stirs back by
+    # 3 turns (the direction alternates), tilts to 20°, then the finish goes to 0.
+    moves = [t for (_, kind, t) in stage.log if kind == "move"]
+    assert moves == [1080.0, 0.0, 20.0, 0.0]
+    planned = plan_steps(rest, RigTiming(stage.motion, 0.0, 0.0))
+    assert planned[1].duration_s > 2 * stage.motion.move_duration_s(1080.0, 720.0)
+    with pytest.raises(ValueError, match="does not begin an avalanche"):
+        remaining_steps(steps, second + 1)
