@@ -422,6 +422,18 @@ def cmd_emulate(args: argparse.Namespace, out: TextIO) -> int:
     return serve_emulator("tcp" if args.tcp is not None else "pty", args.tcp, out)
 
 
+# -- serve ---------------------------------------------------------------------------------
+
+
+def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
+    from pathlib import Path
+
+    from labctl.serve import serve
+
+    folders = [Path(d) for d in (args.dirs or ["runs"])]
+    return serve(folders, args.host, args.port, args.token, out)
+
+
 # -- parser --------------------------------------------------------------------------------
 
 
@@ -521,6 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="info as one JSON object")
     _add_lab(p)
     p.set_defaults(handler=cmd_camera)
+
+    p = sub.add_parser("serve", help="a live web page and JSON API of the runs in folders")
+    p.add_argument("dirs", nargs="*", metavar="DIR", help="folders of run files (runs)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
+    p.add_argument("--port", type=int, default=8048, help="TCP port (8048; 0: any free one)")
+    p.add_argument("--token", metavar="T", help="required on every request; needed beyond loopback")
+    p.set_defaults(handler=cmd_serve)
 
     p = sub.add_parser("emulate", help="serve an emulated device (c867) on a pty or TCP port")
     p.add_argument("device", choices=["c867"])

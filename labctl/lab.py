@@ -103,6 +103,18 @@ class SimSection(_Section):
     reference_duration_s: float = Field(default=2.0, ge=0, le=120)
 
 
+class MonitorSection(_Section):
+    """What a run publishes for viewers (``labctl serve``) beside its journal."""
+
+    heartbeat_s: float = Field(
+        default=30.0,
+        ge=1,
+        le=30,
+        allow_inf_nan=False,
+        description="real seconds between two heartbeats of the progress file (at most 30)",
+    )
+
+
 Occurrence = Annotated[int, Field(ge=1)]
 
 
@@ -208,6 +220,7 @@ class Lab(_Section):
     camera: CameraSection
     sim: SimSection = SimSection()
     faults: FaultsSection = FaultsSection()
+    monitor: MonitorSection = MonitorSection()
 
     @property
     def simulated(self) -> bool:

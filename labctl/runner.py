@@ -12,9 +12,11 @@ file as ``"failed"`` with the reason, and exits 1; the traceback of an unexpecte
 into the run's side folder (``crash.txt``), not onto the operator's screen.
 
 Beside the journal, the side folder ``DIR/<run-id>/`` gets ``progress.json``, rewritten
-atomically after every frame the run file acknowledged (frames, avalanche, row, time), so
-another process can follow a run (or check what a killed run had acknowledged) without
-opening the locked HDF5 file; and, for rigs with an emulated C-867, the emulator's line log
+atomically after every frame the run file acknowledged, at every step and at every heartbeat
+(``[monitor] heartbeat_s`` of the lab file, 30 s by default), and ``latest-frame.jpg``, a
+reduced copy of the latest recorded frame (see :mod:`labctl.progress`), so another process
+can follow a run (or tell a dead run from one that waits) without opening the locked HDF5
+file; and, for rigs with an emulated C-867, the emulator's line log
 (``c867-emulator.jsonl``: every line received and sent, with clock and wall time).
 """
 
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import json
 import os
 import signal
 import sys
@@ -51,14 +52,14 @@ from labctl.engine import (
 )
 from labctl.errors import UserError
 from labctl.lab import SHIPPED, LoadedLab
-from labctl.protocol import LoadedProtocol
+from labctl.progress import ProgressPublisher
+from labctl.protocol import LoadedProtocol, capture_times_s
 from labctl.rig import Rig, build_rig
 
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 SECOND_SIGNAL_WAIT_S = 1.0
 """How long a second Ctrl-C waits for the stage stop to go out before leaving, s."""
-PROGRESS_NAME = "progress.json"
 CONNECT_ATTEMPTS = 3
 
 
@@ -91,15 +92,19 @@ class StoreRecorder:
 
     The engine calls it from two threads (events from the main thread, records from its
     worker), the writer is single-threaded: one lock serialises the calls. After every
-    acknowledged record the side folder's ``progress.json`` is replaced atomically.
+    acknowledged record the progress file and the latest-frame image are published.
     """
 
-    def __init__(self, writer: Any, clock_now: Any) -> None:
+    def __init__(
+        self, writer: Any, clock_now: Any, publisher: ProgressPublisher, schedule_s: FloatArray
+    ) -> None:
         self.writer = writer
         self._now = clock_now
         self._lock = threading.Lock()
         self._avalanche = 0
-        self.progress_path = Path(writer.run_dir) / PROGRESS_NAME
+        self.publisher = publisher
+        self._schedule_s = schedule_s
+        self.progress_path = publisher.path
 
     def begin_avalanche(
         self, theta_start_deg: float, start_time_utc: dt.datetime, calibration: Calibration
@@ -131,20 +136,16 @@ class StoreRecorder:
                 stage_deg=stage_deg,
                 seq=frame.seq,
             )
-            self._write_progress(row, time_s)
-
-    def _write_progress(self, row: int, time_s: float) -> None:
-        """Best effort (a full disk must not stop a run that the writer can still close)."""
-        progress = {
-            "frames": int(self.writer.committed_frames),
-            "avalanche": self._avalanche,
-            "row": int(row),
-            "time_s": float(time_s),
-        }
-        tmp = self.progress_path.with_suffix(".tmp")
-        with contextlib.suppress(OSError):
-            tmp.write_text(json.dumps(progress) + "\n")
-            os.replace(tmp, self.progress_path)
+            frames = int(self.writer.committed_frames)
+        later = self._schedule_s[self._schedule_s > time_s]
+        self.publisher.recorded(
+            frames=frames,
+            avalanche=self._avalanche,
+            row=int(row),
+            time_s=float(time_s),
+            next_capture_s=float(later[0]) if later.size else None,
+        )
+        self.publisher.snapshot(frame.pixels, frames, float(time_s), force=False)
 
     def log_stage(self, time_s: float, position_deg: float) -> None:
         with self._lock:
@@ -157,6 +158,30 @@ class StoreRecorder:
     def end_avalanche(self) -> None:
         with self._lock:
             self.writer.end_avalanche()
+        self.publisher.flush_snapshot()
+
+
+class PublishingReporter:
+    """The operator's reporter, with every step also published in the progress file."""
+
+    def __init__(self, inner: Reporter, publisher: ProgressPublisher) -> None:
+        self.inner = inner
+        self.publisher = publisher
+
+    def step(self, avalanche: int | None, name: str, duration_s: float, detail: str) -> None:
+        self.publisher.step(avalanche, name)
+        self.inner.step(avalanche, name, duration_s, detail)
+
+    def progress(self, fraction: float, text: str) -> None:
+        self.inner.progress(fraction, text)
+
+    def live(
+        self, time_s: float, reading: DrumReading, frames_done: int, frames_total: int
+    ) -> None:
+        self.inner.live(time_s, reading, frames_done, frames_total)
+
+    def note(self, text: str) -> None:
+        self.inner.note(text)
 
 
 class _Signals:
@@ -292,6 +317,7 @@ def _run_on_rig(
     signals = _Signals()
     engine: Engine | None = None
     writer: Any = None
+    publisher: ProgressPublisher | None = None
     status, reason, code = "failed", "", 1
     halted = False
     with signals.installed():
@@ -307,7 +333,10 @@ def _run_on_rig(
                 expected_bytes=expected_bytes,
             )
             meter = (meter_factory or EstimateMeter)(p, rig)
-            recorder = StoreRecorder(writer, rig.clock.now_s)
+            publisher = _publisher(req, rig, writer, run_id, start)
+            publisher.start()
+            recorder = StoreRecorder(writer, rig.clock.now_s, publisher, capture_times_s(p.record))
+            reporter = PublishingReporter(reporter, publisher)
             engine = Engine(
                 req.protocol,
                 rig.stage,
@@ -351,6 +380,8 @@ def _run_on_rig(
                     )
                 with contextlib.suppress(RunFileError):
                     writer.close(status, reason)
+            if publisher is not None:
+                publisher.close(status, reason)
             rig.close()
             _write_device_logs(rig, req.out_dir / run_id)
     path = req.out_dir / f"{run_id}.h5"
@@ -363,6 +394,31 @@ def _run_on_rig(
     if on_end is not None:
         on_end(RunEnd(path, status, reason, code))
     return code
+
+
+def _publisher(
+    req: RunRequest, rig: Rig, writer: Any, run_id: str, start: dt.datetime
+) -> ProgressPublisher:
+    """The progress file of this run: the plan's steps give the ETA; run times are on the
+    rig's clock counted from the wall time the run began."""
+    from labctl.plan import make_plan
+
+    p = req.protocol.protocol
+    plan = make_plan(p, req.lab.lab.stage.limits(), _frame_bytes(req))
+    t0 = rig.clock.now_s()
+
+    def run_now() -> dt.datetime:
+        return start + dt.timedelta(seconds=rig.clock.now_s() - t0)
+
+    return ProgressPublisher(
+        Path(writer.run_dir),
+        run_id,
+        heartbeat_s=req.lab.lab.monitor.heartbeat_s,
+        frames_total=sum(s.captures for s in plan.steps if s.name == "record"),
+        n_avalanches=len(p.tilt.angles_deg),
+        planned_steps=[(s.avalanche, s.name, s.duration_s) for s in plan.steps],
+        run_now=run_now,
+    )
 
 
 def _connect_devices(rig: Rig) -> None:

@@ -140,7 +140,7 @@ def check_killed_run(journal_path: Path, delay_s: float, step: str) -> KillResul
         result.journal_records = len(records)
         if acknowledged > run.n_frames:
             problems.append(f"{acknowledged} frames acknowledged, {run.n_frames} in the file")
-        if progress is not None:
+        if progress is not None and int(progress["frames"]) > 0:  # a frame was acknowledged
             av = run.avalanche(int(progress["avalanche"]))
             row = int(progress["row"])
             if row >= av.n_frames or av.time_s[row] != progress["time_s"]:
