@@ -24,7 +24,7 @@ from starlette.testclient import TestClient
 from labctl.errors import UserError
 from labctl.progress import PROGRESS_NAME, SNAPSHOT_NAME
 from labctl.serve import RunIndex, build_app, is_loopback, serve
-from labctl.store_journal import JournalWriter
+from labctl.store import JournalWriter
 
 PROTOCOL_TEXT = '[batch]\nname = "silica-2.68um"\n'
 NOW = dt.datetime.now(dt.UTC)
@@ -119,7 +119,7 @@ def test_journal_lines_appended_later_are_picked_up(tmp_path: Path) -> None:
     first = index.summary("r1", series=True)
     assert first is not None and len(first["avalanches"][0]["time_s"]) == 5
     with open(side / "journal.jsonl", "ab") as f:  # a torn line: not taken until whole
-        from labctl.store_journal import encode_line
+        from labctl.store import encode_line
 
         line = encode_line({"k": "rec", "av": 1, "row": 5, "time_s": 1e5, "theta_deg": [1, 2, 3]})
         f.write(line[:10])

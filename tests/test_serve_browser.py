@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from labctl.store_journal import encode_line
+from labctl.store import encode_line
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [

@@ -28,7 +28,7 @@ from starlette.responses import JSONResponse, PlainTextResponse, Response
 from starlette.routing import Route
 
 from labctl.serve._runs import RunIndex
-from labctl.store_layout import check_run_id
+from labctl.store import check_run_id
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]

@@ -31,8 +31,7 @@ from labctl.progress import (
     judge,
     read_progress,
 )
-from labctl.store_journal import decode_line
-from labctl.store_layout import JOURNAL_NAME, check_run_id
+from labctl.store import JOURNAL_NAME, check_run_id, decode_line
 
 LAST_EVENTS = 12
 """Events a run summary carries (the latest ones)."""

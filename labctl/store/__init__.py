@@ -86,12 +86,15 @@ The writer is not thread-safe: one thread (the engine's) owns a ``RunWriter``.
 
 from labctl.quality import Quality
 from labctl.store._disk import DEFAULT_RESERVE_BYTES, check_disk_space, estimate_run_bytes
-from labctl.store._journal import Journal, read_journal
+from labctl.store._journal import Journal, JournalWriter, decode_line, encode_line, read_journal
 from labctl.store._layout import (
+    JOURNAL_NAME,
     DiskSpaceError,
     DrumGeometry,
     RunFileError,
     RunStatus,
+    check_run_id,
+    run_dir_path,
 )
 from labctl.store._provenance import collect_provenance, software_versions
 from labctl.store._reader import Avalanche, Event, IntegrityReport, RunFile, open_run
@@ -100,12 +103,14 @@ from labctl.store._writer import RunWriter, WriterStats
 
 __all__ = [
     "DEFAULT_RESERVE_BYTES",
+    "JOURNAL_NAME",
     "Avalanche",
     "DiskSpaceError",
     "DrumGeometry",
     "Event",
     "IntegrityReport",
     "Journal",
+    "JournalWriter",
     "Quality",
     "RunFile",
     "RunFileError",
@@ -113,10 +118,14 @@ __all__ = [
     "RunWriter",
     "WriterStats",
     "check_disk_space",
+    "check_run_id",
     "collect_provenance",
+    "decode_line",
+    "encode_line",
     "estimate_run_bytes",
     "mark_failed",
     "open_run",
     "read_journal",
+    "run_dir_path",
     "software_versions",
 ]
