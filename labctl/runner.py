@@ -52,6 +52,7 @@ from labctl.engine import (
 )
 from labctl.errors import UserError
 from labctl.lab import SHIPPED, LoadedLab
+from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
 from labctl.protocol import LoadedProtocol, capture_times_s
 from labctl.rig import Rig, build_rig
@@ -333,7 +334,8 @@ def _run_on_rig(
                 expected_bytes=expected_bytes,
             )
             meter = (meter_factory or EstimateMeter)(p, rig)
-            publisher = _publisher(req, rig, writer, run_id, start)
+            plan = make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req))
+            publisher = _publisher(req, rig, writer, run_id, start, plan)
             publisher.start()
             recorder = StoreRecorder(writer, rig.clock.now_s, publisher, capture_times_s(p.record))
             reporter = PublishingReporter(reporter, publisher)
@@ -347,7 +349,7 @@ def _run_on_rig(
                 reporter,
                 wall_start_utc=start,
                 truth=rig.truth,
-                plan=make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req)),
+                plan=plan,
             )
             signals.engine = engine
             outcome = engine.run()
@@ -397,14 +399,11 @@ def _run_on_rig(
 
 
 def _publisher(
-    req: RunRequest, rig: Rig, writer: Any, run_id: str, start: dt.datetime
+    req: RunRequest, rig: Rig, writer: Any, run_id: str, start: dt.datetime, plan: Plan
 ) -> ProgressPublisher:
     """The progress file of this run: the plan's steps give the ETA; run times are on the
     rig's clock counted from the wall time the run began."""
-    from labctl.plan import make_plan
-
     p = req.protocol.protocol
-    plan = make_plan(p, req.lab.lab.stage.limits(), _frame_bytes(req))
     t0 = rig.clock.now_s()
 
     def run_now() -> dt.datetime:
