@@ -12,8 +12,9 @@ model and serial. Three lab files ship inside the package and are selected by na
 
 A lab with simulated devices may carry a ``[faults]`` section, validated like the rest:
 ``[faults.camera]`` schedules faults of the simulated camera over its capture attempts,
-``[faults.c867]`` strikes the emulated controller's wire and axis at chosen occurrences of
-the commands it receives. ``--lab NAME`` picks a shipped file, ``--lab PATH`` the lab's own.
+``[faults.c867]`` strikes the C-867's wire and axis at chosen occurrences of the commands it
+receives (the emulated controller's, or the simulated stage's in-process one).
+``--lab NAME`` picks a shipped file, ``--lab PATH`` the lab's own.
 Nothing here imports :mod:`simulators`; :mod:`labctl.rig` turns these sections into
 simulator objects.
 """
@@ -157,6 +158,9 @@ class CameraFaults(_Section):
     connect_fail: Strikes = Field(
         default=Schedule(), description="connect attempts that fail, -105"
     )
+    config_reject: Strikes = Field(
+        default=Schedule(), description="configure calls the camera refuses, -1"
+    )
 
 
 C867_COMMANDS = (
@@ -195,7 +199,9 @@ class LateReply(WireFault):
 
 
 class C867Faults(_Section):
-    """Faults of the emulated C-867 (stage backend ``c867-emulator``)."""
+    """Faults of the C-867: emulated (stage backend ``c867-emulator``, every kind) or
+    modelled under the simulated stage (backend ``sim``: ``disconnect``, ``ont_stuck``,
+    ``motion_error``, counted on the commands the stage's calls stand for)."""
 
     silence: list[WireFault] = []
     garbage: list[WireFault] = []
@@ -247,8 +253,19 @@ def _semantic(file: str, lab: Lab) -> list[Problem]:
         out.append(Problem(file, "stage.default_speed_deg_s", "must not exceed max_speed_deg_s"))
     if lab.faults.camera is not None and lab.camera.backend != "sim":
         out.append(Problem(file, "faults.camera", 'needs camera.backend = "sim"'))
-    if lab.faults.c867 is not None and s.backend != "c867-emulator":
-        out.append(Problem(file, "faults.c867", 'needs stage.backend = "c867-emulator"'))
+    c867 = lab.faults.c867
+    if c867 is not None and s.backend not in ("sim", "c867-emulator"):
+        out.append(Problem(file, "faults.c867", 'needs stage.backend = "sim" or "c867-emulator"'))
+    elif c867 is not None and s.backend == "sim":
+        for kind in ("silence", "garbage", "late"):
+            if getattr(c867, kind):
+                out.append(
+                    Problem(
+                        file,
+                        f"faults.c867.{kind}",
+                        'acts on the wire: needs stage.backend = "c867-emulator"',
+                    )
+                )
     return out
 
 

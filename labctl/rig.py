@@ -30,7 +30,6 @@ import contextlib
 import json
 import math
 import tempfile
-import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,13 +43,13 @@ from drivers.camera import Camera, Frame
 from drivers.stage import Stage
 from labctl.clock import Clock, ScaledClock, VirtualClock, WallClock
 from labctl.errors import UserError
-from labctl.lab import C867Faults, CameraFaults, Lab, LateReply, Schedule, WireFault
+from labctl.lab import C867Faults, CameraFaults, Lab
 from labctl.protocol import Protocol
 
 if TYPE_CHECKING:
     from simulators.c867 import C867Emulator
+    from simulators.faults import C867Faults as SimC867Faults
     from simulators.faults import CameraFaults as SimCameraFaults
-    from simulators.faults import FaultSchedule
     from simulators.sim_camera import SimCamera
     from simulators.world import World
 
@@ -232,37 +231,16 @@ def _scaled_clock(time_scale: float) -> ScaledClock:
     return ScaledClock(time_scale)
 
 
-def _schedule(strikes: Schedule) -> FaultSchedule:
-    from simulators.faults import FaultSchedule
-
-    return FaultSchedule(
-        at=frozenset(strikes.at),
-        every=strikes.every,
-        from_n=strikes.from_n,
-        probability=strikes.probability,
-        seed=strikes.seed,
-    )
-
-
 def _camera_faults(section: CameraFaults | None) -> SimCameraFaults:
     from simulators.faults import CameraFaults as SimCameraFaults
 
-    if section is None:
-        return SimCameraFaults()
-    return SimCameraFaults(
-        hang=_schedule(section.hang),
-        hang_s=section.hang_s,
-        disconnect=_schedule(section.disconnect),
-        disconnect_s=section.disconnect_s,
-        busy=_schedule(section.busy),
-        timeout=_schedule(section.timeout),
-        timeout_s=section.timeout_s,
-        storage_full=_schedule(section.storage_full),
-        capture_error=_schedule(section.error),
-        capture_error_code=section.error_code,
-        broken_from=section.broken_from,
-        connect_fail=_schedule(section.connect_fail),
-    )
+    return SimCameraFaults.from_section(section.model_dump() if section is not None else {})
+
+
+def _c867_faults(section: C867Faults | None) -> SimC867Faults | None:
+    from simulators.faults import C867Faults as SimC867Faults
+
+    return SimC867Faults.from_section(section.model_dump()) if section is not None else None
 
 
 def _sim_camera(
@@ -280,96 +258,23 @@ def _sim_camera(
         faults=faults,
     )
 
-    def struck() -> dict[str, int]:
-        out: Counter[str] = Counter()
-        for n in range(1, camera.attempts + 1):
-            kind = faults.capture_fault(n)
-            if kind is not None:
-                out[f"camera {kind}"] += 1
-        for n in range(1, camera.counter.count("connect") + 1):
-            if faults.connect_fail.hits(n):
-                out["camera connect_fail"] += 1
-        return dict(out)
-
-    return camera, struck
-
-
-class _WireFaultScript:
-    """Strikes the lab's ``[faults.c867]`` at the commands an emulated C-867 receives.
-
-    :meth:`before` is called with every received command before the controller executes
-    it, so a fault armed for the struck command applies to its own reply.
-    """
-
-    def __init__(self, faults: C867Faults, emulator: C867Emulator) -> None:
-        self.emulator = emulator
-        self.rules: list[tuple[str, WireFault, FaultSchedule]] = [
-            (kind, rule, _schedule(rule))
-            for kind in ("silence", "garbage", "late", "disconnect", "ont_stuck", "motion_error")
-            for rule in getattr(faults, kind)
-        ]
-        self._counts: Counter[str] = Counter()
-        self._injected: Counter[str] = Counter()
-        self._lock = threading.Lock()
-        self._ont_stuck = False
-
-    def before(self, command: str) -> None:
-        parts = command.split()
-        if not parts:
-            return
-        mnemonic = parts[0].upper()
-        with self._lock:
-            self._counts[mnemonic] += 1
-            n = self._counts[mnemonic]
-            if self._ont_stuck and mnemonic in ("MOV", "MVR", "FRF"):
-                self._ont_stuck = False
-                self.emulator.set_ont_stuck(False)
-            for kind, rule, schedule in self.rules:
-                if rule.command == mnemonic and schedule.hits(n):
-                    self._strike(kind, rule)
-                    self._injected[f"c867 {kind}"] += 1
-
-    def _strike(self, kind: str, rule: WireFault) -> None:
-        em = self.emulator
-        if kind == "silence":
-            em.silence_next(rule.replies)
-        elif kind == "garbage":
-            em.garble_next(count=rule.replies)
-        elif kind == "late" and isinstance(rule, LateReply):
-            em.delay_next(rule.delay_s, rule.replies)
-        elif kind == "disconnect":
-            em.disconnect()
-        elif kind == "ont_stuck":
-            self._ont_stuck = True
-            em.set_ont_stuck(True)
-        elif kind == "motion_error":
-            em.trigger_motion_error()
-
-    def injected(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._injected)
+    return camera, camera.faults_injected
 
 
 def _emulator(
     clock: Clock, axis: Any, lab: Lab, faults: C867Faults | None
 ) -> tuple[C867Emulator, Callable[[], dict[str, int]]]:
-    """A C-867 emulator on ``axis`` whose controller strikes ``faults`` (not started)."""
-    from simulators.c867 import C867Config, C867Controller, C867Emulator
+    """A C-867 emulator on ``axis`` that strikes the lab's C-867 faults (not started)."""
+    from simulators.c867 import C867Emulator
+    from simulators.c867_model import C867Config
 
     emulator = C867Emulator(
-        clock, kinematics=axis, config=C867Config(reference_duration_s=lab.sim.reference_duration_s)
+        clock,
+        kinematics=axis,
+        config=C867Config(reference_duration_s=lab.sim.reference_duration_s),
+        faults=_c867_faults(faults),
     )
-    if faults is None:
-        return emulator, dict
-    script = _WireFaultScript(faults, emulator)
-
-    class ScriptedController(C867Controller):
-        def execute(self, command: str) -> list[str] | None:
-            script.before(command)
-            return super().execute(command)
-
-    emulator.controller = ScriptedController(clock, axis, emulator.controller.config)
-    return emulator, script.injected
+    return emulator, emulator.faults_injected
 
 
 def _emulator_log(emulator: C867Emulator) -> str:
@@ -397,6 +302,7 @@ def _sim_rig(p: Protocol, lab: Lab, seed: int) -> Rig:
         lab.stage.limits(),
         kinematics=axis,
         reference_duration_s=lab.sim.reference_duration_s,
+        faults=_c867_faults(lab.faults.c867),
     )
     stage.force_reference = lab.stage.force_reference
     camera, camera_faults = _sim_camera(renderer, clock, lab)
@@ -408,7 +314,7 @@ def _sim_rig(p: Protocol, lab: Lab, seed: int) -> Rig:
         world=world,
         closers=[camera.close, stage.close],
         truth=lambda frame: world.true_theta_deg(frame.time_s),
-        fault_counters=[camera_faults],
+        fault_counters=[camera_faults, stage.faults_injected],
     )
 
 

@@ -1,11 +1,13 @@
 """A PI C-867 (GCS 2.0) emulator with one M-660 axis ``"1"``, on a pty or a TCP socket.
 
-Two layers, kept apart:
+Three layers, kept apart:
 
-* :class:`C867Controller` is the controller: the GCS 2.0 command set, one error register,
-  servo / reference / motion state, the parameter table. Motion runs on an
-  :class:`~simulators.kinematics.AxisKinematics` on the injected clock, so a tilt commanded
-  over the wire moves the world that reads the same kinematics. It has no I/O:
+* :class:`~simulators.c867_model.C867Model` (its own module) is the controller's state and
+  rules: error register, servo / reference / motion state, the parameter table. Motion runs
+  on an :class:`~simulators.kinematics.AxisKinematics` on the injected clock, so a tilt
+  commanded over the wire moves the world that reads the same kinematics. The simulated
+  stage uses the same model without any GCS text.
+* :class:`C867Controller` is the GCS 2.0 command set over that model. It has no I/O:
   ``execute("POS? 1")`` returns the reply lines.
 * :class:`C867Emulator` puts a controller on a wire: a raw-mode pty (give the slave path to
   ``PISerial``) or a localhost TCP server (give the port to ``PISocket``), served by one
@@ -16,10 +18,11 @@ Two layers, kept apart:
   faults (silence, garbage, late replies, disconnect) switchable at run time.
 
 Behaviour follows the lab's C-867 research spec (§9 checklist). Where the real controller's
-behaviour is unverified, the choices are documented on :class:`C867Config` and in the
-command handlers. Units: degrees, deg/s, deg/s², seconds. Motion and settling times are on
-the injected clock; wire-level delays (late replies) are in real seconds, because the peer
-(pipython) times out in real time.
+behaviour is unverified, the choices are documented on
+:class:`~simulators.c867_model.C867Config` and in the command handlers. Units: degrees,
+deg/s, deg/s², seconds. Motion and settling times are on the injected clock; wire-level
+delays (late replies) are in real seconds, because the peer (pipython) times out in real
+time.
 """
 
 from __future__ import annotations
@@ -39,8 +42,32 @@ from dataclasses import dataclass, field
 from types import FrameType, TracebackType
 from typing import Literal, Self, TextIO
 
-from drivers.stage import M660_MAX_SPEED_DEG_S
 from labctl.clock import Clock
+from simulators.c867_model import (
+    E_INVALID_AXIS,
+    E_INVALID_REAL,
+    E_PARAM_COUNT,
+    E_PARAM_OUT_OF_RANGE,
+    E_SYNTAX,
+    E_UNKNOWN_COMMAND,
+    E_UNKNOWN_PARAMETER,
+    P_ACCELERATION,
+    P_DECELERATION,
+    P_HAS_REFERENCE,
+    P_MAX_ACCELERATION,
+    P_MAX_DECELERATION,
+    P_MAX_VELOCITY,
+    P_NO_LIMIT_SWITCHES,
+    P_STAGE_NAME,
+    P_TRAVEL_NEGATIVE,
+    P_TRAVEL_POSITIVE,
+    P_VELOCITY,
+    C867Config,
+    C867Model,
+    GcsError,
+    ParamValue,
+)
+from simulators.faults import C867Faults, C867FaultScript
 from simulators.kinematics import AxisKinematics
 
 AXIS = "1"
@@ -62,116 +89,6 @@ but not implemented, so it is answered like any unknown command: error 2, no rep
 
 READY_CHAR = "\u00b1"  # '±' = 0xB1 in cp1252
 BUSY_CHAR = "\u00b0"  # '°' = 0xB0 in cp1252
-
-# GCS error codes used here.
-E_SYNTAX = 1
-E_UNKNOWN_COMMAND = 2
-E_MOVE_WITHOUT_REF_OR_SERVO = 5
-E_POS_OUT_OF_LIMITS = 7
-E_STOPPED = 10
-E_INVALID_AXIS = 15
-E_PARAM_OUT_OF_RANGE = 17
-E_PARAM_COUNT = 24
-E_INVALID_REAL = 25
-E_NOT_ALLOWED_FOR_STAGE = 34
-E_UNKNOWN_PARAMETER = 54
-E_MOTION_ERROR = -1024
-
-# Parameter ids (C-863/C-867 family, see spec §5.7).
-P_MAX_VELOCITY = 0x0A
-P_ACCELERATION = 0x0B
-P_DECELERATION = 0x0C
-P_HAS_REFERENCE = 0x14
-P_TRAVEL_POSITIVE = 0x15
-P_REFERENCE_VALUE = 0x16
-P_TRAVEL_NEGATIVE = 0x30
-P_NO_LIMIT_SWITCHES = 0x32
-P_STAGE_NAME = 0x3C
-P_SETTLING_TIME = 0x3F
-P_VELOCITY = 0x49
-P_MAX_ACCELERATION = 0x4A
-P_MAX_DECELERATION = 0x4B
-P_REFERENCE_VELOCITY = 0x50
-P_ON_TARGET_WINDOW = 0x406
-P_UNIT = 0x07000601
-
-ParamType = Literal["INT", "FLOAT", "CHAR"]
-
-
-@dataclass(frozen=True)
-class C867Config:
-    """How the emulated controller is set up; every field is a documented assumption.
-
-    The real unit's values (IDN text, stage name, TMN/TMX, VEL/ACC/DEC and their maxima,
-    settling time) are open questions of the spec; read them on the rig and copy them here.
-
-    * ``travel_min_deg``/``travel_max_deg``: TMN?/TMX? (params 0x30, 0x15). The M-660 turns
-      without end, so the defaults are huge and the position is never wrapped.
-    * ``acceleration_deg_s2``/``deceleration_deg_s2``: the ramp of the axis the controller
-      makes when it is given no kinematics (a shared one keeps its own ramp, which ACC/DEC
-      then change). The maxima are params 0x4A/0x4B.
-    * ``settling_time_s``: param 0x3F, time at rest before ONT? reads 1.
-    * ``reference_duration_s``: how long FRF keeps the controller busy (#7 reads 0xB0, #5
-      reads moving). Referencing does not turn the axis in the kinematics: the reference
-      switch is assumed at the power-up position, and at the end the position is set to
-      param 0x16 (``reference_position_deg``).
-    * ``reply_to_bad_axis``: a query naming a bad axis sets error 15 and, by default, sends
-      nothing (pipython then waits out its timeout); ``True`` answers ``<axis>=0`` lines so
-      that fast tests get the error from the next ``ERR?`` instead.
-    * ``velocity_error_code``: VEL/ACC/DEC out of range (17, "parameter out of range"; the
-      real code may be 8 "velocity out of limits").
-    * ``pos_refused_error_code``: ``POS`` with RON=1 (unknown on the real unit; 34
-      "command not allowed for selected stage(s)").
-    * ``disabled_commands``: mnemonics (``"HLT"``, ``"#7"`` …) this firmware lacks: they are
-      left out of HLP? and answered as unknown (error 2), e.g. to exercise a fallback.
-    """
-
-    idn: str = "(c)2019 Physik Instrumente (PI) GmbH & Co. KG, C-867.160, 0000000000, 01.022"
-    firmware_lines: tuple[str, ...] = ("FW_ARM: V01.022", "labctl C-867 emulator: 1.0")
-    stage_name: str = "M-660.55"
-    travel_min_deg: float = -1e9
-    travel_max_deg: float = 1e9
-    max_velocity_deg_s: float = 720.0
-    velocity_deg_s: float = 90.0
-    acceleration_deg_s2: float = 5000.0
-    deceleration_deg_s2: float = 5000.0
-    max_acceleration_deg_s2: float = 20000.0
-    max_deceleration_deg_s2: float = 20000.0
-    settling_time_s: float = 0.02
-    on_target_window_deg: float = 0.001
-    reference_duration_s: float = 0.4
-    reference_position_deg: float = 0.0
-    reference_velocity_deg_s: float = 30.0
-    reply_to_bad_axis: bool = False
-    velocity_error_code: int = E_PARAM_OUT_OF_RANGE
-    pos_refused_error_code: int = E_NOT_ALLOWED_FOR_STAGE
-    disabled_commands: frozenset[str] = frozenset()
-
-    def __post_init__(self) -> None:
-        if not self.travel_min_deg < self.travel_max_deg:
-            raise ValueError("travel_min_deg must be below travel_max_deg")
-        if not 0 < self.velocity_deg_s <= self.max_velocity_deg_s:
-            raise ValueError("velocity must be in (0, max_velocity]")
-        if self.settling_time_s < 0 or self.reference_duration_s < 0:
-            raise ValueError("settling and reference durations must be >= 0 s")
-
-
-@dataclass
-class _Param:
-    """One entry of the parameter table (HPA?/SPA?)."""
-
-    value: int | float | str
-    kind: ParamType
-    description: str
-
-
-class _GcsFailError(Exception):
-    """A command failed with GCS error ``code`` (set-commands send nothing)."""
-
-    def __init__(self, code: int) -> None:
-        super().__init__(code)
-        self.code = code
-
 
 _HELP: tuple[tuple[str, str], ...] = (
     ("#4", "Request Status Register"),
@@ -226,9 +143,9 @@ def _parse_float(token: str) -> float:
     try:
         value = float(token)
     except ValueError:
-        raise _GcsFailError(E_INVALID_REAL) from None
+        raise GcsError(E_INVALID_REAL) from None
     if not math.isfinite(value):
-        raise _GcsFailError(E_INVALID_REAL)
+        raise GcsError(E_INVALID_REAL)
     return value
 
 
@@ -237,9 +154,9 @@ def _parse_bool(token: str) -> bool:
     try:
         value = int(token)
     except ValueError:
-        raise _GcsFailError(E_SYNTAX) from None
+        raise GcsError(E_SYNTAX) from None
     if value not in (0, 1):
-        raise _GcsFailError(E_PARAM_OUT_OF_RANGE)
+        raise GcsError(E_PARAM_OUT_OF_RANGE)
     return value == 1
 
 
@@ -248,7 +165,7 @@ def _parse_param_id(token: str) -> int:
     try:
         return int(token, 16) if token.lower().startswith("0x") else int(token, 10)
     except ValueError:
-        raise _GcsFailError(E_SYNTAX) from None
+        raise GcsError(E_SYNTAX) from None
 
 
 def format_reply(lines: Iterable[str]) -> bytes:
@@ -257,11 +174,11 @@ def format_reply(lines: Iterable[str]) -> bytes:
 
 
 class C867Controller:
-    """The emulated C-867 with one M-660 axis; GCS 2.0 without any I/O.
+    """The emulated C-867's GCS 2.0 command set over a :class:`C867Model`, without any I/O.
 
-    Thread-safe: :meth:`execute` and the fault methods hold one lock. State that changes by
-    itself (end of referencing, a scheduled motion error) is brought up to date on the clock
-    at every call. Power-up state: servo off, RON 1, unreferenced, error register 0.
+    :meth:`execute` parses one command line, calls the model and formats the reply; a
+    refused command sets the model's error register and sends nothing. Thread-safe: one lock
+    (the model's) for every command and fault.
     """
 
     def __init__(
@@ -269,62 +186,13 @@ class C867Controller:
         clock: Clock,
         kinematics: AxisKinematics | None = None,
         config: C867Config | None = None,
+        faults: C867FaultScript | None = None,
     ) -> None:
+        self.model = C867Model(clock, kinematics, config, faults)
         self.clock = clock
-        self.config = config if config is not None else C867Config()
-        cfg = self.config
-        if kinematics is None:
-            kinematics = AxisKinematics(
-                clock, 0.0, cfg.acceleration_deg_s2, cfg.deceleration_deg_s2
-            )
-        self.kinematics = kinematics
-        self._lock = threading.RLock()
-        self._error = 0
-        self._servo = False
-        self._ron = True
-        self._referenced = False
-        self._referencing_until_s: float | None = None
-        self._settle_from_s = clock.now_s()
-        self._ont_stuck = False
-        self._motion_error_at_s: float | None = None
-        self._params: dict[int, _Param] = {
-            P_MAX_VELOCITY: _Param(
-                cfg.max_velocity_deg_s, "FLOAT", "Maximum Closed-Loop Velocity (Phys. Unit/s)"
-            ),
-            P_ACCELERATION: _Param(
-                kinematics.accel_deg_s2, "FLOAT", "Closed-Loop Acceleration (Phys. Unit/s2)"
-            ),
-            P_DECELERATION: _Param(
-                kinematics.decel_deg_s2, "FLOAT", "Closed-Loop Deceleration (Phys. Unit/s2)"
-            ),
-            P_HAS_REFERENCE: _Param(1, "INT", "Has Reference Switch"),
-            P_TRAVEL_POSITIVE: _Param(
-                cfg.travel_max_deg, "FLOAT", "Maximum Travel In Positive Direction"
-            ),
-            P_REFERENCE_VALUE: _Param(
-                cfg.reference_position_deg, "FLOAT", "Value At Reference Position"
-            ),
-            P_TRAVEL_NEGATIVE: _Param(
-                -cfg.travel_min_deg, "FLOAT", "Maximum Travel In Negative Direction"
-            ),
-            P_NO_LIMIT_SWITCHES: _Param(1, "INT", "Stage Has No Limit Switches"),
-            P_STAGE_NAME: _Param(cfg.stage_name, "CHAR", "Stage Name"),
-            P_SETTLING_TIME: _Param(cfg.settling_time_s, "FLOAT", "Settling Time (s)"),
-            P_VELOCITY: _Param(cfg.velocity_deg_s, "FLOAT", "Closed-Loop Velocity"),
-            P_MAX_ACCELERATION: _Param(
-                cfg.max_acceleration_deg_s2, "FLOAT", "Maximum Closed-Loop Acceleration"
-            ),
-            P_MAX_DECELERATION: _Param(
-                cfg.max_deceleration_deg_s2, "FLOAT", "Maximum Closed-Loop Deceleration"
-            ),
-            P_REFERENCE_VELOCITY: _Param(
-                cfg.reference_velocity_deg_s, "FLOAT", "Velocity For Reference Moves"
-            ),
-            P_ON_TARGET_WINDOW: _Param(
-                cfg.on_target_window_deg, "FLOAT", "On-Target Settling Window"
-            ),
-            P_UNIT: _Param("DEG", "CHAR", "Axis Unit"),
-        }
+        self.config = self.model.config
+        self.kinematics = self.model.kinematics
+        m = self.model
         self._handlers: dict[str, Callable[[list[str]], list[str] | None]] = {
             "#4": self._q_status,
             "#5": self._q_moving,
@@ -334,41 +202,41 @@ class C867Controller:
             "#24": self._stop_all,
             "*IDN?": self._q_idn,
             "ACC": self._set_acc,
-            "ACC?": lambda a: self._axis_query(a, lambda: _fmt(self._float(P_ACCELERATION))),
-            "CST?": lambda a: self._axis_query(a, lambda: str(self._params[P_STAGE_NAME].value)),
+            "ACC?": lambda a: self._axis_query(a, lambda: _fmt(m.param(P_ACCELERATION))),
+            "CST?": lambda a: self._axis_query(a, lambda: str(m.params[P_STAGE_NAME].value)),
             "CSV?": self._q_csv,
             "DEC": self._set_dec,
-            "DEC?": lambda a: self._axis_query(a, lambda: _fmt(self._float(P_DECELERATION))),
+            "DEC?": lambda a: self._axis_query(a, lambda: _fmt(m.param(P_DECELERATION))),
             "ERR?": self._q_err,
             "FRF": self._frf,
-            "FRF?": lambda a: self._axis_query(a, lambda: "1" if self._referenced else "0"),
+            "FRF?": lambda a: self._axis_query(a, lambda: "1" if m.referenced else "0"),
             "HLP?": self._q_hlp,
             "HLT": self._hlt,
             "HPA?": self._q_hpa,
             "LIM?": lambda a: self._axis_query(
-                a, lambda: "0" if self._params[P_NO_LIMIT_SWITCHES].value else "1"
+                a, lambda: "0" if m.params[P_NO_LIMIT_SWITCHES].value else "1"
             ),
             "MOV": self._mov,
-            "MOV?": lambda a: self._axis_query(a, lambda: _fmt(self.kinematics.target_deg())),
+            "MOV?": lambda a: self._axis_query(a, lambda: _fmt(m.target_deg())),
             "MVR": self._mvr,
-            "ONT?": lambda a: self._axis_query(a, lambda: "1" if self._on_target() else "0"),
+            "ONT?": lambda a: self._axis_query(a, lambda: "1" if m.on_target() else "0"),
             "POS": self._pos,
-            "POS?": lambda a: self._axis_query(a, lambda: _fmt(self.kinematics.position_deg())),
+            "POS?": lambda a: self._axis_query(a, lambda: _fmt(m.position_deg())),
             "RON": self._ron_set,
-            "RON?": lambda a: self._axis_query(a, lambda: "1" if self._ron else "0"),
+            "RON?": lambda a: self._axis_query(a, lambda: "1" if m.reference_mode else "0"),
             "SAI?": self._q_sai,
             "SPA": self._spa,
             "SPA?": self._q_spa,
             "STP": self._stop_all,
             "SVO": self._svo,
-            "SVO?": lambda a: self._axis_query(a, lambda: "1" if self._servo else "0"),
-            "TMN?": lambda a: self._axis_query(a, lambda: _fmt(-self._float(P_TRAVEL_NEGATIVE))),
-            "TMX?": lambda a: self._axis_query(a, lambda: _fmt(self._float(P_TRAVEL_POSITIVE))),
+            "SVO?": lambda a: self._axis_query(a, lambda: "1" if m.servo_on else "0"),
+            "TMN?": lambda a: self._axis_query(a, lambda: _fmt(-m.param(P_TRAVEL_NEGATIVE))),
+            "TMX?": lambda a: self._axis_query(a, lambda: _fmt(m.param(P_TRAVEL_POSITIVE))),
             "TRS?": lambda a: self._axis_query(
-                a, lambda: "1" if self._params[P_HAS_REFERENCE].value else "0"
+                a, lambda: "1" if m.params[P_HAS_REFERENCE].value else "0"
             ),
             "VEL": self._set_vel,
-            "VEL?": lambda a: self._axis_query(a, lambda: _fmt(self._float(P_VELOCITY))),
+            "VEL?": lambda a: self._axis_query(a, lambda: _fmt(m.param(P_VELOCITY))),
             "VER?": self._q_ver,
         }
 
@@ -377,175 +245,111 @@ class C867Controller:
         """Run one command line (or ``"#5"``-style single-byte command).
 
         Returns the reply lines, or ``None`` when the controller sends nothing (every
-        set-command, and failed queries). Errors go to the error register only.
+        set-command, and failed queries). Errors go to the error register only. Faults
+        scripted for the command strike before it is acted on.
         """
         parts = command.split()
         if not parts:
             return None
         mnemonic = parts[0].upper()
-        with self._lock:
-            self._update()
+        self.model.received(command)
+        with self.model.lock:
             handler = self._handlers.get(mnemonic)
             if handler is None or mnemonic in self.config.disabled_commands:
-                self._error = E_UNKNOWN_COMMAND
+                self.model.set_error(E_UNKNOWN_COMMAND)
                 return None
             try:
                 return handler(parts[1:])
-            except _GcsFailError as fail:
-                self._error = fail.code
+            except GcsError as fail:
+                self.model.set_error(fail.code)
                 return None
 
     @property
     def error_code(self) -> int:
         """The error register, without clearing it."""
-        with self._lock:
-            return self._error
+        return self.model.error_code
 
     @property
     def servo_on(self) -> bool:
-        with self._lock:
-            self._update()
-            return self._servo
+        return self.model.servo_on
 
     @property
     def referenced(self) -> bool:
-        with self._lock:
-            self._update()
-            return self._referenced
+        return self.model.referenced
 
     @property
     def referencing(self) -> bool:
         """True while FRF keeps the controller busy."""
-        with self._lock:
-            self._update()
-            return self._referencing_until_s is not None
+        return self.model.referencing
 
     @property
     def velocity_deg_s(self) -> float:
-        with self._lock:
-            return self._float(P_VELOCITY)
+        return self.model.velocity_deg_s
 
     def on_target(self) -> bool:
         """What ONT? would answer now."""
-        with self._lock:
-            self._update()
-            return self._on_target()
+        return self.model.on_target()
 
     def set_ont_stuck(self, stuck: bool = True) -> None:
         """Fault: ONT? reads 0 whatever the axis does (seen on a C-867 after a stop)."""
-        with self._lock:
-            self._ont_stuck = stuck
+        self.model.set_ont_stuck(stuck)
 
     def trigger_motion_error(self) -> None:
         """Fault: following error now; the axis stops, the servo drops, error −1024."""
-        with self._lock:
-            self._motion_error()
+        self.model.trigger_motion_error()
 
     def schedule_motion_error(self, at_s: float) -> None:
         """Fault: a motion error at clock time ``at_s`` (applied at the first command
         received at or after it)."""
-        with self._lock:
-            self._motion_error_at_s = at_s
+        self.model.schedule_motion_error(at_s)
 
     def power_up(self, *, servo: bool, referenced: bool) -> None:
         """Put the controller in a given state, as a startup macro would (for tests)."""
-        with self._lock:
-            self._servo = servo
-            self._referenced = referenced
-            self._referencing_until_s = None
-            self._settle_from_s = self.clock.now_s()
-
-    # -- state ---------------------------------------------------------------------------
-    def _float(self, pid: int) -> float:
-        return float(self._params[pid].value)
-
-    def _update(self) -> None:
-        now = self.clock.now_s()
-        if self._referencing_until_s is not None and now >= self._referencing_until_s:
-            self._referencing_until_s = None
-            self.kinematics.set_position(self._float(P_REFERENCE_VALUE))
-            self._referenced = True
-            self._settle_from_s = now
-        if self._motion_error_at_s is not None and now >= self._motion_error_at_s:
-            self._motion_error_at_s = None
-            self._motion_error()
-
-    def _motion_error(self) -> None:
-        self.kinematics.stop_abrupt()
-        self._servo = False
-        self._referencing_until_s = None
-        self._error = E_MOTION_ERROR
-
-    def _on_target(self) -> bool:
-        if not self._servo or self._ont_stuck or self._referencing_until_s is not None:
-            return False
-        if self.kinematics.is_moving():
-            return False
-        settled_from = max(self._settle_from_s, self.kinematics.move_end_s())
-        return self.clock.now_s() >= settled_from + self._float(P_SETTLING_TIME)
-
-    def _moving(self) -> bool:
-        return self.kinematics.is_moving() or self._referencing_until_s is not None
-
-    def _abort_referencing(self) -> None:
-        if self._referencing_until_s is not None:
-            self._referencing_until_s = None
-            self._referenced = False
+        self.model.power_up(servo=servo, referenced=referenced)
 
     # -- argument helpers ----------------------------------------------------------------
     def _axis_query(self, args: list[str], value: Callable[[], str]) -> list[str] | None:
         axes = args or [AXIS]
         lines = [f"{a}={value()}" if a == AXIS else f"{a}=0" for a in axes]
         if any(a != AXIS for a in axes):
-            self._error = E_INVALID_AXIS
+            self.model.set_error(E_INVALID_AXIS)
             return lines if self.config.reply_to_bad_axis else None
         return lines
 
     @staticmethod
     def _check_axes(args: list[str]) -> None:
         if any(a != AXIS for a in args):
-            raise _GcsFailError(E_INVALID_AXIS)
+            raise GcsError(E_INVALID_AXIS)
 
     @staticmethod
     def _pairs(args: list[str]) -> list[tuple[str, str]]:
         if not args or len(args) % 2:
-            raise _GcsFailError(E_PARAM_COUNT)
+            raise GcsError(E_PARAM_COUNT)
         pairs = list(zip(args[0::2], args[1::2], strict=True))
         if any(a != AXIS for a, _ in pairs):
-            raise _GcsFailError(E_INVALID_AXIS)
+            raise GcsError(E_INVALID_AXIS)
         return pairs
 
     @staticmethod
     def _no_args(args: list[str]) -> None:
         if args:
-            raise _GcsFailError(E_PARAM_COUNT)
+            raise GcsError(E_PARAM_COUNT)
 
     # -- queries -------------------------------------------------------------------------
     def _unknown(self, args: list[str]) -> list[str] | None:
-        raise _GcsFailError(E_UNKNOWN_COMMAND)
+        raise GcsError(E_UNKNOWN_COMMAND)
 
     def _q_status(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
-        bits = 0
-        if self._error:
-            bits |= 0x0100
-        if self._servo:
-            bits |= 0x1000
-        if self.kinematics.is_moving():
-            bits |= 0x2000
-        if self._referencing_until_s is not None:
-            bits |= 0x4000
-        if self._on_target():
-            bits |= 0x8000
-        return [f"0x{bits:04X}"]
+        return [f"0x{self.model.status_bits():04X}"]
 
     def _q_moving(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
-        return ["1" if self._moving() else "0"]
+        return ["1" if self.model.moving() else "0"]
 
     def _q_ready(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
-        return [BUSY_CHAR if self._referencing_until_s is not None else READY_CHAR]
+        return [BUSY_CHAR if self.model.referencing else READY_CHAR]
 
     def _q_macro(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
@@ -565,8 +369,7 @@ class C867Controller:
 
     def _q_err(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
-        code, self._error = self._error, 0
-        return [str(code)]
+        return [str(self.model.take_error())]
 
     def _q_hlp(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
@@ -577,112 +380,71 @@ class C867Controller:
         self._no_args(args)
         body = [
             f"0x{pid:X}=\t0\t1\t{p.kind}\tmotorcontroller\t{p.description}"
-            for pid, p in sorted(self._params.items())
+            for pid, p in sorted(self.model.params.items())
         ]
         return ["The following parameters are valid:", *body, "end of help"]
 
     def _q_sai(self, args: list[str]) -> list[str] | None:
         if args and [a.upper() for a in args] != ["ALL"]:
-            raise _GcsFailError(E_PARAM_COUNT)
+            raise GcsError(E_PARAM_COUNT)
         return [AXIS]
 
     def _format_param(self, pid: int) -> str:
-        p = self._params[pid]
+        p = self.model.params[pid]
         if p.kind == "FLOAT":
             return f"{float(p.value):.10g}"
         return str(p.value)
 
     def _q_spa(self, args: list[str]) -> list[str] | None:
+        params = self.model.params
         if len(args) <= 1:
             self._check_axes(args)
-            return [f"{AXIS} 0x{pid:X}={self._format_param(pid)}" for pid in sorted(self._params)]
+            return [f"{AXIS} 0x{pid:X}={self._format_param(pid)}" for pid in sorted(params)]
         if len(args) % 2:
-            raise _GcsFailError(E_PARAM_COUNT)
+            raise GcsError(E_PARAM_COUNT)
         lines = []
         for item, pid_token in zip(args[0::2], args[1::2], strict=True):
             if item != AXIS:
-                raise _GcsFailError(E_INVALID_AXIS)
+                raise GcsError(E_INVALID_AXIS)
             pid = _parse_param_id(pid_token)
-            if pid not in self._params:
-                raise _GcsFailError(E_UNKNOWN_PARAMETER)
+            if pid not in params:
+                raise GcsError(E_UNKNOWN_PARAMETER)
             lines.append(f"{item} 0x{pid:X}={self._format_param(pid)}")
         return lines
 
     # -- set-commands --------------------------------------------------------------------
-    def _check_move_allowed(self) -> None:
-        if not self._servo:
-            raise _GcsFailError(E_MOVE_WITHOUT_REF_OR_SERVO)
-        if self._referencing_until_s is not None or (self._ron and not self._referenced):
-            raise _GcsFailError(E_MOVE_WITHOUT_REF_OR_SERVO)
-
-    def _start_moves(self, targets: list[float]) -> None:
-        lo = -self._float(P_TRAVEL_NEGATIVE)
-        hi = self._float(P_TRAVEL_POSITIVE)
-        self._check_move_allowed()
-        if any(not lo <= t <= hi for t in targets):
-            raise _GcsFailError(E_POS_OUT_OF_LIMITS)
-        speed = self._float(P_VELOCITY)
-        for target in targets:
-            kin = self.kinematics
-            # Re-sending the target of the running move (e.g. a host retry) changes nothing.
-            if kin.is_moving() and kin.target_deg() == target:
-                continue
-            kin.start_move(target, speed)
-
     def _mov(self, args: list[str]) -> list[str] | None:
-        targets = [_parse_float(v) for _, v in self._pairs(args)]
-        self._start_moves(targets)
+        self.model.move_to([_parse_float(v) for _, v in self._pairs(args)])
         return None
 
     def _mvr(self, args: list[str]) -> list[str] | None:
         deltas = [_parse_float(v) for _, v in self._pairs(args)]
-        base = self.kinematics.target_deg()
-        self._start_moves([base + d for d in deltas])
+        base = self.model.target_deg()
+        self.model.move_to([base + d for d in deltas])
         return None
 
     def _svo(self, args: list[str]) -> list[str] | None:
-        states = [_parse_bool(v) for _, v in self._pairs(args)]
-        for on in states:
-            if not on and self._servo:
-                self.kinematics.stop_abrupt()
-                self._abort_referencing()
-            if on and not self._servo:
-                self._settle_from_s = self.clock.now_s()
-            self._servo = on
+        for on in [_parse_bool(v) for _, v in self._pairs(args)]:
+            self.model.set_servo(on)
         return None
 
     def _ron_set(self, args: list[str]) -> list[str] | None:
-        states = [_parse_bool(v) for _, v in self._pairs(args)]
-        for on in states:
-            self._ron = on
+        for on in [_parse_bool(v) for _, v in self._pairs(args)]:
+            self.model.set_reference_mode(on)
         return None
 
     def _pos(self, args: list[str]) -> list[str] | None:
-        values = [_parse_float(v) for _, v in self._pairs(args)]
-        if self._ron:
-            raise _GcsFailError(self.config.pos_refused_error_code)
-        for value in values:
-            self.kinematics.set_position(value)
-            self._referenced = True
+        for value in [_parse_float(v) for _, v in self._pairs(args)]:
+            self.model.set_position(value)
         return None
 
     def _frf(self, args: list[str]) -> list[str] | None:
         self._check_axes(args)
-        if not self._servo:
-            raise _GcsFailError(E_MOVE_WITHOUT_REF_OR_SERVO)
-        self.kinematics.halt()
-        self._referenced = False
-        self._referencing_until_s = self.clock.now_s() + self.config.reference_duration_s
+        self.model.reference()
         return None
 
     def _set_limited(self, args: list[str], pid: int, max_pid: int) -> None:
-        values = [_parse_float(v) for _, v in self._pairs(args)]
-        if any(not 0 < v <= self._float(max_pid) for v in values):
-            raise _GcsFailError(self.config.velocity_error_code)
-        for v in values:
-            self._params[pid].value = v
-        self.kinematics.accel_deg_s2 = self._float(P_ACCELERATION)
-        self.kinematics.decel_deg_s2 = self._float(P_DECELERATION)
+        self.model.set_limited(pid, max_pid, [_parse_float(v) for _, v in self._pairs(args)])
 
     def _set_vel(self, args: list[str]) -> list[str] | None:
         self._set_limited(args, P_VELOCITY, P_MAX_VELOCITY)
@@ -698,64 +460,37 @@ class C867Controller:
 
     def _spa(self, args: list[str]) -> list[str] | None:
         if not args or len(args) % 3:
-            raise _GcsFailError(E_PARAM_COUNT)
-        updates: list[tuple[int, int | float | str]] = []
+            raise GcsError(E_PARAM_COUNT)
+        updates: list[tuple[int, ParamValue]] = []
         for item, pid_token, raw in zip(args[0::3], args[1::3], args[2::3], strict=True):
             if item != AXIS:
-                raise _GcsFailError(E_INVALID_AXIS)
+                raise GcsError(E_INVALID_AXIS)
             pid = _parse_param_id(pid_token)
-            if pid not in self._params:
-                raise _GcsFailError(E_UNKNOWN_PARAMETER)
-            kind = self._params[pid].kind
-            value: int | float | str
+            if pid not in self.model.params:
+                raise GcsError(E_UNKNOWN_PARAMETER)
+            kind = self.model.params[pid].kind
+            value: ParamValue
             if kind == "FLOAT":
                 value = _parse_float(raw)
             elif kind == "INT":
                 try:
                     value = int(raw, 16) if raw.lower().startswith("0x") else int(raw)
                 except ValueError:
-                    raise _GcsFailError(E_SYNTAX) from None
+                    raise GcsError(E_SYNTAX) from None
             else:
                 value = raw
             updates.append((pid, value))
-        trial = {pid: p.value for pid, p in self._params.items()}
-        trial.update(dict(updates))
-        self._check_param_consistency(trial)
-        for pid, value in updates:
-            self._params[pid].value = value
-        self.kinematics.accel_deg_s2 = self._float(P_ACCELERATION)
-        self.kinematics.decel_deg_s2 = self._float(P_DECELERATION)
+        self.model.set_params(updates)
         return None
-
-    def _check_param_consistency(self, p: dict[int, int | float | str]) -> None:
-        """Refuse (17) parameter sets the stage cannot run with."""
-
-        def f(pid: int) -> float:
-            return float(p[pid])
-
-        ok = (
-            0 < f(P_MAX_VELOCITY) <= M660_MAX_SPEED_DEG_S
-            and 0 < f(P_VELOCITY) <= f(P_MAX_VELOCITY)
-            and 0 < f(P_ACCELERATION) <= f(P_MAX_ACCELERATION)
-            and 0 < f(P_DECELERATION) <= f(P_MAX_DECELERATION)
-            and f(P_SETTLING_TIME) >= 0
-            and f(P_TRAVEL_POSITIVE) > -f(P_TRAVEL_NEGATIVE)
-        )
-        if not ok:
-            raise _GcsFailError(E_PARAM_OUT_OF_RANGE)
 
     def _hlt(self, args: list[str]) -> list[str] | None:
         self._check_axes(args)
-        self.kinematics.halt()
-        self._abort_referencing()
-        self._error = E_STOPPED
+        self.model.halt()
         return None
 
     def _stop_all(self, args: list[str]) -> list[str] | None:
         self._no_args(args)
-        self.kinematics.stop_abrupt()
-        self._abort_referencing()
-        self._error = E_STOPPED
+        self.model.stop_all()
         return None
 
 
@@ -826,7 +561,9 @@ class C867Emulator:
     :meth:`garble_next`, :meth:`delay_next`, :meth:`send_unsolicited`, :meth:`disconnect`;
     controller faults: :meth:`set_ont_stuck`, :meth:`trigger_motion_error`,
     :meth:`schedule_motion_error`. A silenced or garbled command is still executed; only its
-    reply is lost or replaced, as on a faulty line.
+    reply is lost or replaced, as on a faulty line. ``faults`` scripts them for a run: each
+    strikes at chosen occurrences of a received command (:meth:`faults_injected` counts
+    them).
     """
 
     def __init__(
@@ -834,9 +571,13 @@ class C867Emulator:
         clock: Clock,
         kinematics: AxisKinematics | None = None,
         config: C867Config | None = None,
+        faults: C867Faults | None = None,
     ) -> None:
         self.clock = clock
-        self.controller = C867Controller(clock, kinematics, config)
+        self._fault_script = C867FaultScript(faults) if faults is not None else None
+        self.controller = C867Controller(clock, kinematics, config, self._fault_script)
+        if self._fault_script is not None:
+            self._fault_script.attach(self.controller.model, self, self)
         self._framer = GcsFramer()
         self._lock = threading.RLock()
         self._log_changed = threading.Condition(self._lock)
@@ -1014,6 +755,10 @@ class C867Emulator:
         self._wake()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._link_dropped.wait(timeout=2.0)
+
+    def faults_injected(self) -> dict[str, int]:
+        """Scripted faults struck so far, by ``"c867 <kind>"``."""
+        return self._fault_script.injected() if self._fault_script is not None else {}
 
     def set_ont_stuck(self, stuck: bool = True) -> None:
         """ONT? reads 0 whatever the axis does."""

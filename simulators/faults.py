@@ -6,15 +6,21 @@ of the device's fault dataclass). Schedules are pure functions of the occurrence
 a run with the same configuration fails at the same places every time, and
 :class:`EventCounter` numbers the occurrences thread-safely.
 
-The stage section comes first; device sections follow it, each self-contained.
+One fault model per device, each the image of its lab-file section (``[faults.c867]``,
+``[faults.camera]``) field for field: :class:`C867Faults` for the C-867 (emulated or
+modelled in process under the simulated stage), :class:`CameraFaults` for the simulated
+camera. ``from_section`` builds each from the section as plain data, so this module knows
+nothing of the lab file's classes.
 """
 
 from __future__ import annotations
 
 import random
 import threading
-from collections.abc import Iterable
-from dataclasses import dataclass, field
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Literal, Protocol
 
 # Shared schedule logic -------------------------------------------------------------------
 
@@ -74,6 +80,19 @@ class FaultSchedule:
         return False
 
 
+def schedule_from(entry: Mapping[str, object]) -> FaultSchedule:
+    """A :class:`FaultSchedule` from plain data: ``{at, every, from_n, probability, seed}``
+    (missing keys keep their defaults; other keys are ignored)."""
+    at = entry.get("at", ())
+    every = entry.get("every", 0)
+    from_n = entry.get("from_n", 0)
+    probability = entry.get("probability", 0.0)
+    seed = entry.get("seed", 0)
+    assert isinstance(at, Iterable) and isinstance(every, int) and isinstance(from_n, int)
+    assert isinstance(probability, int | float) and isinstance(seed, int)
+    return FaultSchedule(frozenset(int(n) for n in at), every, from_n, float(probability), seed)
+
+
 class EventCounter:
     """Thread-safe counters of event occurrences, one per event name."""
 
@@ -94,57 +113,192 @@ class EventCounter:
             return self._counts.get(event, 0)
 
 
-# Stage faults ----------------------------------------------------------------------------
+# C-867 faults -----------------------------------------------------------------------------
+
+
+C867FaultKind = Literal["silence", "garbage", "late", "disconnect", "ont_stuck", "motion_error"]
+C867_FAULT_KINDS: tuple[C867FaultKind, ...] = (
+    "silence",
+    "garbage",
+    "late",
+    "disconnect",
+    "ont_stuck",
+    "motion_error",
+)
+"""Every kind of C-867 fault, in the order they strike when several hit one command."""
+C867_WIRE_KINDS: frozenset[C867FaultKind] = frozenset({"silence", "garbage", "late"})
+"""Kinds that act on the replies on a wire, so only an emulated controller has them."""
+C867_MOTION_COMMANDS = frozenset({"MOV", "MVR", "FRF"})
+"""Commands that end an ``ont_stuck`` fault."""
 
 
 @dataclass(frozen=True)
-class StageFaults:
-    """Faults of the simulated M-660 / C-867, scheduled over moves and connects.
+class CommandFault:
+    """One fault struck at the occurrences ``schedule`` of the received command ``command``
+    (a GCS mnemonic such as ``"MOV"`` or ``"POS?"``), acting on ``replies`` replies from
+    there on (``silence``, ``garbage``, ``late``), each ``delay_s`` real seconds late
+    (``late``)."""
 
-    Moves are counted from 1 for every accepted ``move_to``/``move_by`` of the run; at most
-    one move fault applies to a move, in the order timeout, stall, motion error, disconnect.
+    command: str
+    schedule: FaultSchedule = field(default_factory=FaultSchedule)
+    replies: int = 1
+    delay_s: float = 0.5
 
-    * ``move_timeout``: the axis travels to the target but never reports on target (the
-      closed loop keeps hunting), so ``wait_on_target`` times out.
-    * ``move_stall``: the axis stops short, at ``stall_fraction`` of the distance, and
-      never reports on target.
-    * ``motion_error``: the axis is blocked at ``motion_error_fraction`` of the distance;
-      when it comes to rest there the controller switches the servo off and reports GCS
-      error −1024, raised as :class:`~drivers.errors.MotionError` by the next call.
-    * ``disconnect``: the link drops when the move is commanded (the move is not started);
-      every call raises :class:`~drivers.errors.StageConnectionError` until ``connect``.
-    * ``connect_fail``: the listed ``connect`` attempts (1-based) fail.
+
+@dataclass(frozen=True)
+class C867Faults:
+    """Faults of the C-867 (emulated over a wire, or modelled in process by the simulated
+    stage), struck at occurrences of the commands the controller receives.
+
+    * ``silence``: the next ``replies`` replies are not sent (the host times out);
+    * ``garbage``: the next ``replies`` replies are replaced by garbage;
+    * ``late``: the next ``replies`` replies are sent ``delay_s`` real seconds late;
+    * ``disconnect``: the link drops (the host must reconnect);
+    * ``ont_stuck``: ``ONT?`` reads 0 until the next motion command (MOV, MVR, FRF);
+    * ``motion_error``: following error: the axis stops at once, the servo drops, GCS error
+      −1024.
+
+    The first three act on the wire and exist only for an emulated controller. The simulated
+    stage stands for its calls with the commands the C-867 driver sends for them (``MOV``
+    for a move, ``ONT?`` for on-target, ``FRF`` for referencing …), so the other three
+    strike it at the same kinds of places.
     """
 
-    move_timeout: FaultSchedule = field(default_factory=FaultSchedule)
-    move_stall: FaultSchedule = field(default_factory=FaultSchedule)
-    stall_fraction: float = 0.5
-    motion_error: FaultSchedule = field(default_factory=FaultSchedule)
-    motion_error_fraction: float = 0.5
-    disconnect: FaultSchedule = field(default_factory=FaultSchedule)
-    connect_fail: FaultSchedule = field(default_factory=FaultSchedule)
+    silence: tuple[CommandFault, ...] = ()
+    garbage: tuple[CommandFault, ...] = ()
+    late: tuple[CommandFault, ...] = ()
+    disconnect: tuple[CommandFault, ...] = ()
+    ont_stuck: tuple[CommandFault, ...] = ()
+    motion_error: tuple[CommandFault, ...] = ()
 
-    def __post_init__(self) -> None:
-        for name in ("stall_fraction", "motion_error_fraction"):
-            value = getattr(self, name)
-            if not 0.0 <= value < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {value}")
+    @classmethod
+    def from_section(cls, section: Mapping[str, Sequence[Mapping[str, object]]]) -> C867Faults:
+        """From a lab file's ``[faults.c867]`` section as plain data (``model_dump()``):
+        per kind a list of ``{command, replies, delay_s?, at, every, from_n, probability,
+        seed}``."""
 
-    def move_fault(self, n: int) -> str | None:
-        """The fault hitting move ``n``: ``"timeout"``, ``"stall"``, ``"motion_error"``,
-        ``"disconnect"`` or ``None``."""
-        if self.move_timeout.hits(n):
-            return "timeout"
-        if self.move_stall.hits(n):
-            return "stall"
-        if self.motion_error.hits(n):
-            return "motion_error"
-        if self.disconnect.hits(n):
-            return "disconnect"
-        return None
+        def rule(entry: Mapping[str, object]) -> CommandFault:
+            schedule = schedule_from(entry)
+            replies = entry.get("replies", 1)
+            delay_s = entry.get("delay_s", 0.5)
+            assert isinstance(replies, int) and isinstance(delay_s, int | float)
+            return CommandFault(str(entry["command"]), schedule, replies, float(delay_s))
+
+        return cls(
+            **{kind: tuple(rule(e) for e in section.get(kind, ())) for kind in C867_FAULT_KINDS}
+        )
+
+    def rules(self) -> list[tuple[C867FaultKind, CommandFault]]:
+        """Every rule with its kind, in :data:`C867_FAULT_KINDS` order."""
+        return [(kind, rule) for kind in C867_FAULT_KINDS for rule in getattr(self, kind)]
+
+    @property
+    def wire_kinds(self) -> list[C867FaultKind]:
+        """The kinds used here that need a wire."""
+        return [kind for kind, _ in self.rules() if kind in C867_WIRE_KINDS]
 
 
-# End of the stage section ----------------------------------------------------------------
+class C867Axis(Protocol):
+    """Where axis faults land: the controller model."""
+
+    def set_ont_stuck(self, stuck: bool = True) -> None: ...
+
+    def trigger_motion_error(self) -> None: ...
+
+
+class C867Link(Protocol):
+    """Where ``disconnect`` lands: the emulator's wire or the simulated stage's link."""
+
+    def disconnect(self) -> None: ...
+
+
+class C867Wire(Protocol):
+    """Where the wire kinds land: the emulator's replies."""
+
+    def silence_next(self, count: int) -> None: ...
+
+    def garble_next(self, text: str = ..., count: int = 1) -> None: ...
+
+    def delay_next(self, delay_s: float, count: int = 1) -> None: ...
+
+
+class C867FaultScript:
+    """Strikes :class:`C867Faults` at the commands a C-867 receives.
+
+    :meth:`before` is called with every received command before the controller acts on
+    it, so a fault armed for the struck command applies to its own reply. Occurrences are
+    counted per mnemonic; :meth:`injected` counts the faults struck, by ``"c867 <kind>"``.
+    Attach where the faults land (:meth:`attach`) before the first command.
+    """
+
+    def __init__(self, faults: C867Faults) -> None:
+        self.faults = faults
+        self._rules = faults.rules()
+        self._axis: C867Axis | None = None
+        self._link: C867Link | None = None
+        self._wire: C867Wire | None = None
+        self._counts: Counter[str] = Counter()
+        self._injected: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._ont_stuck = False
+
+    def attach(self, axis: C867Axis, link: C867Link, wire: C867Wire | None = None) -> None:
+        """Set where the faults land; without a ``wire`` (the simulated stage) the wire
+        kinds are refused with :class:`ValueError`."""
+        if wire is None and self.faults.wire_kinds:
+            kinds = ", ".join(sorted(set(self.faults.wire_kinds)))
+            raise ValueError(f"C-867 faults {kinds} act on a wire: they need the emulated C-867")
+        self._axis, self._link, self._wire = axis, link, wire
+
+    def before(self, command: str) -> None:
+        parts = command.split()
+        if not parts:
+            return
+        mnemonic = parts[0].upper()
+        with self._lock:
+            self._counts[mnemonic] += 1
+            n = self._counts[mnemonic]
+            axis, link, wire = self._axis, self._link, self._wire
+            assert axis is not None and link is not None, "attach() the script first"
+            if self._ont_stuck and mnemonic in C867_MOTION_COMMANDS:
+                self._ont_stuck = False
+                axis.set_ont_stuck(False)
+            for kind, rule in self._rules:
+                if rule.command == mnemonic and rule.schedule.hits(n):
+                    self._strike(kind, rule, axis, link, wire)
+                    self._injected[f"c867 {kind}"] += 1
+
+    def _strike(
+        self,
+        kind: C867FaultKind,
+        rule: CommandFault,
+        axis: C867Axis,
+        link: C867Link,
+        wire: C867Wire | None,
+    ) -> None:
+        if kind in C867_WIRE_KINDS:
+            assert wire is not None  # attach() refuses wire kinds without a wire
+            if kind == "silence":
+                wire.silence_next(rule.replies)
+            elif kind == "garbage":
+                wire.garble_next(count=rule.replies)
+            else:
+                wire.delay_next(rule.delay_s, rule.replies)
+        elif kind == "disconnect":
+            link.disconnect()
+        elif kind == "ont_stuck":
+            self._ont_stuck = True
+            axis.set_ont_stuck(True)
+        elif kind == "motion_error":
+            axis.trigger_motion_error()
+
+    def injected(self) -> dict[str, int]:
+        """Faults struck so far, by ``"c867 <kind>"``."""
+        with self._lock:
+            return dict(self._injected)
+
+
+# End of the C-867 section ------------------------------------------------------------------
 
 
 # Camera faults ---------------------------------------------------------------------------
@@ -193,7 +347,7 @@ class CameraFaults:
     * ``busy``: :class:`CameraBusyError` (−110), transient.
     * ``timeout``: :class:`CameraTimeoutError` (−10) after ``timeout_s`` of clock time.
     * ``storage_full``: :class:`CameraStorageFullError` (−3).
-    * ``capture_error``: :class:`CameraError` with ``capture_error_code`` (default −1),
+    * ``error``: :class:`CameraError` with ``error_code`` (default −1),
       a transient failure for the attempts it lists.
     * ``broken_from``: from this attempt on (0 = never) every capture fails with −113,
       also after reconnecting: a permanent failure.
@@ -210,8 +364,8 @@ class CameraFaults:
     timeout: FaultSchedule = field(default_factory=FaultSchedule)
     timeout_s: float = 10.0
     storage_full: FaultSchedule = field(default_factory=FaultSchedule)
-    capture_error: FaultSchedule = field(default_factory=FaultSchedule)
-    capture_error_code: int = GP_ERROR
+    error: FaultSchedule = field(default_factory=FaultSchedule)
+    error_code: int = GP_ERROR
     broken_from: int = 0
     connect_fail: FaultSchedule = field(default_factory=FaultSchedule)
     config_reject: FaultSchedule = field(default_factory=FaultSchedule)
@@ -223,8 +377,21 @@ class CameraFaults:
                 raise ValueError(f"CameraFaults.{name} must be >= 0 s, got {value}")
         if self.broken_from < 0:
             raise ValueError("CameraFaults.broken_from must be >= 0 (0 disables it)")
-        if self.capture_error_code >= 0:
-            raise ValueError("CameraFaults.capture_error_code must be a negative gphoto2 code")
+        if self.error_code >= 0:
+            raise ValueError("CameraFaults.error_code must be a negative gphoto2 code")
+
+    @classmethod
+    def from_section(cls, section: Mapping[str, object]) -> CameraFaults:
+        """From a lab file's ``[faults.camera]`` section as plain data (``model_dump()``):
+        schedules as ``{at, every, from_n, probability, seed}``, the other fields as they
+        are (same names as here)."""
+        values: dict[str, object] = {}
+        for f in fields(cls):
+            if f.name not in section:
+                continue
+            value = section[f.name]
+            values[f.name] = schedule_from(value) if isinstance(value, Mapping) else value
+        return cls(**values)  # type: ignore[arg-type]
 
     def capture_fault(self, n: int) -> CameraFaultKind | None:
         """The fault hitting capture attempt ``n`` (1-based), or ``None``."""
@@ -236,7 +403,7 @@ class CameraFaults:
             ("busy", self.busy),
             ("timeout", self.timeout),
             ("storage_full", self.storage_full),
-            ("error", self.capture_error),
+            ("error", self.error),
         ):
             if schedule.hits(n):
                 return kind

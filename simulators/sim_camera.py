@@ -161,6 +161,20 @@ class SimCamera(Camera):
         """Frames delivered so far (captures that returned a frame; seq 0 … this − 1)."""
         return self._seq
 
+    def faults_injected(self) -> dict[str, int]:
+        """Faults of :attr:`faults` struck so far, by ``"camera <kind>"``."""
+        out: dict[str, int] = {}
+        for n in range(1, self.attempts + 1):
+            kind = self.faults.capture_fault(n)
+            if kind is not None:
+                out[f"camera {kind}"] = out.get(f"camera {kind}", 0) + 1
+        struck = sum(
+            self.faults.connect_fail.hits(n) for n in range(1, self.counter.count("connect") + 1)
+        )
+        if struck:
+            out["camera connect_fail"] = struck
+        return out
+
     def identity(self) -> CameraIdentity:
         """Backend ``sim``, model ``Simulated D7100``, with the render scale as extra."""
         return CameraIdentity(
@@ -305,4 +319,4 @@ class SimCamera(Camera):
         elif fault == "disconnect":
             self._connected = False
             self._away_until_s = self.clock.now_s() + f.disconnect_s
-        raise camera_fault_error(fault, n, f.capture_error_code)
+        raise camera_fault_error(fault, n, f.error_code)

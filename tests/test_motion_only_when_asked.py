@@ -21,7 +21,8 @@ from drivers.pi_c867 import C867Stage
 from labctl.cli import main
 from labctl.clock import VirtualClock, WallClock
 from labctl.store import open_run
-from simulators.c867 import C867Config, C867Emulator
+from simulators.c867 import C867Emulator
+from simulators.c867_model import C867Config
 from simulators.sim_stage import SimStage
 
 ROOT = Path(__file__).resolve().parents[1]

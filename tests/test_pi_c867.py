@@ -30,7 +30,8 @@ from drivers.errors import (
 from drivers.pi_c867 import C867Stage, stage_error_for
 from drivers.stage import StageLimits
 from labctl.clock import Clock, ScaledClock, VirtualClock
-from simulators.c867 import C867Config, C867Emulator
+from simulators.c867 import C867Emulator
+from simulators.c867_model import C867Config
 from simulators.kinematics import AxisKinematics
 
 REPLY_TIMEOUT_S = 0.25

@@ -306,3 +306,25 @@ def test_fault_sections_are_validated(tmp_path: Path, section: str, field: str) 
     assert any(line.startswith(f"{path}: {field}") for line in lines), lines
     for line in lines:  # FILE: field: reason
         assert re.fullmatch(rf"{re.escape(str(path))}: faults\.[^:]+: \S.*", line), line
+
+
+def test_each_fault_section_maps_onto_its_device_fault_model_field_for_field() -> None:
+    """[faults.camera] and [faults.c867] are the simulators' fault models, one to one."""
+    import dataclasses
+
+    from labctl.lab import C867Faults as C867Section
+    from labctl.lab import CameraFaults as CameraSection
+    from simulators.faults import C867Faults, CameraFaults
+
+    for section, model in ((CameraSection, CameraFaults), (C867Section, C867Faults)):
+        assert set(section.model_fields) == {f.name for f in dataclasses.fields(model)}
+    lab = CameraSection.model_validate({"busy": [2, 3], "hang_s": 5.0, "error_code": -7})
+    faults = CameraFaults.from_section(lab.model_dump())
+    assert faults.busy.hits(2) and faults.busy.hits(3) and not faults.busy.hits(1)
+    assert (faults.hang_s, faults.error_code) == (5.0, -7)
+    c867 = C867Section.model_validate(
+        {"late": [{"command": "POS?", "at": [4], "delay_s": 2.0, "replies": 3}]}
+    )
+    (rule,) = C867Faults.from_section(c867.model_dump()).late
+    assert (rule.command, rule.replies, rule.delay_s) == ("POS?", 3, 2.0)
+    assert rule.schedule.hits(4) and not rule.schedule.hits(3)

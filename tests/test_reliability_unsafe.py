@@ -25,7 +25,8 @@ from drivers.errors import NotReferencedError, ServoOffError, SoftLimitError, Sp
 from drivers.pi_c867 import C867Stage
 from drivers.stage import M660_MAX_SPEED_DEG_S, StageLimits
 from labctl.clock import VirtualClock, WallClock
-from simulators.c867 import C867Config, C867Emulator
+from simulators.c867 import C867Emulator
+from simulators.c867_model import C867Config
 
 LIMITS = StageLimits(min_deg=-100.0, max_deg=100.0, max_speed_deg_s=360.0)
 

@@ -149,7 +149,7 @@ def test_permanent_failure_survives_reconnects() -> None:
 
 def test_other_capture_faults_and_connect_and_config_faults() -> None:
     faults = CameraFaults(
-        capture_error=FaultSchedule.on(1),
+        error=FaultSchedule.on(1),
         storage_full=FaultSchedule.on(2),
         timeout=FaultSchedule.on(3),
         timeout_s=7.0,

@@ -21,13 +21,15 @@ from drivers.errors import (
 )
 from drivers.stage import StageLimits
 from labctl.clock import VirtualClock
-from simulators.faults import EventCounter, FaultSchedule, StageFaults
+from simulators.c867 import C867Controller
+from simulators.c867_model import C867Config
+from simulators.faults import C867Faults, CommandFault, EventCounter, FaultSchedule
 from simulators.kinematics import AxisKinematics
 from simulators.sim_stage import SimStage
 
 
 def _ready(
-    faults: StageFaults | None = None, settling_time_s: float = 0.0
+    faults: C867Faults | None = None, settling_time_s: float = 0.0
 ) -> tuple[SimStage, VirtualClock]:
     clock = VirtualClock()
     stage = SimStage(
@@ -150,33 +152,28 @@ def test_servo_off_stops_the_axis_where_it_is() -> None:
     assert stage.position_deg() == here and not stage.on_target()
 
 
-def test_fault_timeout_on_the_second_move() -> None:
-    stage, _ = _ready(StageFaults(move_timeout=FaultSchedule.on(2)))
+def test_fault_ont_stuck_on_the_second_move() -> None:
+    stage, _ = _ready(C867Faults(ont_stuck=(CommandFault("MOV", FaultSchedule.on(2)),)))
     stage.move_and_wait(10.0, 100.0)
     stage.move_to(20.0, 100.0)
     with pytest.raises(StageTimeoutError):
         stage.wait_on_target(timeout_s=1.0)
     assert stage.position_deg() == 20.0  # it got there but never reported on target
-    stage.move_and_wait(30.0, 100.0)  # the third move is fine
-    assert stage.counter.count("move") == 3
+    stage.move_and_wait(30.0, 100.0)  # the next move command ends the fault
+    assert stage.faults_injected() == {"c867 ont_stuck": 1}
 
 
-def test_fault_stall_stops_short() -> None:
-    stage, _ = _ready(StageFaults(move_stall=FaultSchedule.on(1), stall_fraction=0.25))
+def test_fault_motion_error_stops_the_axis_at_once_and_raises() -> None:
+    stage, clock = _ready(C867Faults(motion_error=(CommandFault("ONT?", FaultSchedule.on(1)),)))
     stage.move_to(100.0, 100.0)
-    with pytest.raises(StageTimeoutError):
-        stage.wait_on_target()
-    assert stage.position_deg() == pytest.approx(25.0)
-    assert stage.target_deg() == 100.0
-
-
-def test_fault_motion_error_raises_on_the_next_call() -> None:
-    stage, _ = _ready(StageFaults(motion_error=FaultSchedule.on(1)))
-    stage.move_to(100.0, 100.0)
+    clock.advance_s(0.5)
     with pytest.raises(MotionError) as err:
-        stage.wait_on_target()
+        stage.on_target()
     assert err.value.code == -1024
-    assert stage.position_deg() == pytest.approx(50.0)
+    here = stage.position_deg()
+    assert 40.0 < here < 60.0
+    clock.advance_s(1.0)
+    assert stage.position_deg() == here  # stopped abruptly, no deceleration ramp
     assert not stage.servo_on()
     with pytest.raises(ServoOffError):
         stage.move_to(0.0)
@@ -184,18 +181,51 @@ def test_fault_motion_error_raises_on_the_next_call() -> None:
     stage.move_and_wait(0.0, 100.0)  # recovered
 
 
-def test_fault_disconnect_and_connect_failures() -> None:
-    faults = StageFaults(disconnect=FaultSchedule.on(2), connect_fail=FaultSchedule.on(2))
-    stage, _ = _ready(faults)
+def test_fault_disconnect_drops_the_link_until_connect() -> None:
+    stage, _ = _ready(C867Faults(disconnect=(CommandFault("MOV", FaultSchedule.on(2)),)))
     stage.move_and_wait(5.0, 100.0)
     with pytest.raises(StageConnectionError):
         stage.move_to(6.0, 100.0)
     with pytest.raises(StageConnectionError):
         stage.position_deg()
-    with pytest.raises(StageConnectionError):
-        stage.connect()  # second connect attempt fails by schedule
     stage.connect()
     assert stage.position_deg() == 5.0 and stage.is_referenced()
+    assert stage.faults_injected() == {"c867 disconnect": 1}
+
+
+def test_wire_faults_need_the_emulated_controller() -> None:
+    with pytest.raises(ValueError, match="silence act on a wire"):
+        SimStage(VirtualClock(), faults=C867Faults(silence=(CommandFault("POS?"),)))
+
+
+def test_the_simulated_stage_and_the_emulator_follow_the_same_rules() -> None:
+    """One controller model: reference position and motion error alike over GCS and in
+    process."""
+    config = C867Config(reference_position_deg=12.5, settling_time_s=0.0)
+    clock = VirtualClock()
+    gcs = C867Controller(clock, AxisKinematics(clock), config)
+    for line in ("SVO 1 1", "FRF 1"):
+        assert gcs.execute(line) is None
+    stage = SimStage(clock, StageLimits(min_deg=-3600, max_deg=3600))
+    stage.model.set_params([(0x16, 12.5)])
+    stage.connect()
+    stage.set_servo(True)
+    stage.reference()
+    assert gcs.execute("POS? 1") == ["1=12.500000"] and stage.position_deg() == 12.5
+    for line in ("VEL 1 100", "MOV 1 112.5"):
+        assert gcs.execute(line) is None
+    stage.move_to(112.5, 100.0)
+    clock.advance_s(0.5)
+    gcs.trigger_motion_error()
+    stage.model.trigger_motion_error()
+    with pytest.raises(MotionError):
+        stage.position_deg()
+    assert gcs.execute("ERR?") == ["-1024"]
+    stopped = stage.position_deg()
+    assert gcs.execute("POS? 1") == [f"1={stopped:.6f}"]
+    clock.advance_s(1.0)
+    assert stage.position_deg() == stopped and gcs.execute("POS? 1") == [f"1={stopped:.6f}"]
+    assert gcs.execute("SVO? 1") == ["1=0"] and not stage.servo_on()
 
 
 def test_shared_kinematics_shows_moves_to_the_world() -> None:
@@ -222,7 +252,5 @@ def test_fault_schedule_is_deterministic() -> None:
     assert FaultSchedule(from_n=3).hits(3) and not FaultSchedule(from_n=3).hits(2)
     with pytest.raises(ValueError):
         FaultSchedule.on(0)
-    with pytest.raises(ValueError):
-        StageFaults(stall_fraction=1.0)
     c = EventCounter()
     assert [c.next("move"), c.next("move"), c.next("capture")] == [1, 2, 1]
