@@ -14,7 +14,6 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
-from drivers.errors import DeviceError
 from labctl import __version__
 from labctl.completion import SHELLS
 from labctl.errors import InvalidFileError, Problem, UserError
@@ -337,57 +336,33 @@ def _add_lab(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_stage(args: argparse.Namespace, out: TextIO) -> int:
-    from labctl.rig import open_stage
+    from labctl import stagecmd
 
-    loaded = _lab_for(args)
-    stage = open_stage(loaded.lab)
-    if args.action == "move":  # refuse an unsafe move before anything reaches the stage
-        stage.motion.check_target(args.angle_deg)
-        stage.motion.resolve_speed(args.speed_deg_s)
-    with stage:
-        if args.action == "info":
-            ident = stage.identity().as_dict()
-            state: dict[str, Any] = {
-                "referenced": stage.is_referenced(),
-                "servo_on": stage.servo_on(),
-                "position_deg": stage.position_deg(),
-                "soft_limits_deg": [stage.limits.min_deg, stage.limits.max_deg],
-                "max_speed_deg_s": stage.limits.max_speed_deg_s,
-            }
-            if args.json:
-                json.dump({"identity": ident, **state}, out, indent=2)
-                out.write("\n")
-                return 0
-            info = {**{f"identity.{k}": v for k, v in ident.items() if v}, **state}
-            for k, v in info.items():
-                print(f"{k:<22} {v}", file=out)
-            return 0
-        if args.action == "stop":
-            stage.stop()
-            print(f"stopped at {stage.position_deg():.4f} deg", file=out)
-            return 0
-        ready = stage.make_ready(
-            force_reference=True if args.action == "reference" else None,
-            notify=lambda line: print(line, file=out, flush=True),
-        )
-        if ready.referenced_now:
-            print(f"referenced; position {ready.position_deg:.4f} deg", file=out)
-        if args.action == "move":
-            stage.move_to(args.angle_deg, args.speed_deg_s)
-            stage.wait_on_target()
-            print(f"on target at {stage.position_deg():.4f} deg", file=out)
-    return 0
+    return stagecmd.run(args, lambda: _lab_for(args), out, _command_line())
+
+
+def _command_line() -> str:
+    """This process's command, for the owner line of a device lock."""
+    return " ".join(["labctl", *sys.argv[1:]])
 
 
 # -- camera --------------------------------------------------------------------------------
 
 
 def cmd_camera(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl import ownership
+
+    loaded = _lab_for(args)
+    device = ownership.camera_device(loaded.lab.camera)
+    with ownership.claims([device], _command_line()):
+        return _camera_action(args, loaded, out)
+
+
+def _camera_action(args: argparse.Namespace, loaded: Any, out: TextIO) -> int:
     from pathlib import Path
 
     from labctl.rig import open_camera
 
-    loaded = _lab_for(args)
     camera = open_camera(loaded.lab)
     with camera:
         if args.action == "info":
@@ -559,13 +534,14 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
         parser.error("stage move needs ANGLE (degrees)")
     handler: Handler = args.handler
     try:
-        return handler(args, out)
+        with _device_claims(args):
+            return handler(args, out)
     except UserError as exc:
         print(str(exc), file=sys.stderr)
         return exc.exit_code
-    except DeviceError as exc:
-        print(f"labctl {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    except KeyboardInterrupt:  # Ctrl-C before a command installed its own handling
+        print(f"labctl {args.command}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # The reader went away (``labctl … | head``): stop quietly, and keep Python's
         # final flush of stdout from raising again.
@@ -573,9 +549,30 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 0
     except Exception as exc:
+        # Imported here: the device stack (numpy) is not loaded before a device claim.
+        from drivers.errors import DeviceError
         from labctl.store import RunFileError
 
+        if isinstance(exc, DeviceError):
+            print(f"labctl {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
         if not isinstance(exc, RunFileError):
             raise
         print(f"labctl {args.command}: {exc}", file=sys.stderr)
         return 1
+
+
+def _device_claims(args: argparse.Namespace) -> Any:
+    """For commands that use devices: claim those the lab file names, first of all (a
+    second process is refused before anything heavy is loaded). ``stage stop`` claims
+    nothing here: it asks the owner instead."""
+    from contextlib import nullcontext
+
+    from labctl import ownership
+
+    uses_devices = args.command in ("run", "camera") or (
+        args.command == "stage" and args.action != "stop"
+    )
+    if not uses_devices or getattr(args, "sim", False):
+        return nullcontext()
+    return ownership.early_claims(args.lab, _command_line())

@@ -52,6 +52,7 @@ from labctl.engine import (
 )
 from labctl.errors import UserError
 from labctl.lab import SHIPPED, LoadedLab
+from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
 from labctl.protocol import LoadedProtocol, capture_times_s
@@ -62,6 +63,8 @@ EXIT_SIGTERM = 143
 SECOND_SIGNAL_WAIT_S = 1.0
 """How long a second Ctrl-C waits for the stage stop to go out before leaving, s."""
 CONNECT_ATTEMPTS = 3
+REPORT_WAIT_S = AT_REST_TIMEOUT_S + 1.0
+"""How long the end of an interrupted run waits for its stop report, s."""
 
 
 @dataclass(frozen=True)
@@ -195,12 +198,23 @@ class _Signals:
         self.closing = False
         """Set while the run is being closed: a first signal then changes nothing."""
         self._previous: dict[int, Any] = {}
+        self.on_first: Callable[[], threading.Thread] | None = None
+        """Called at the first signal: starts the thread that reports the stage stopped to
+        the process that asked (``labctl stage stop``)."""
+        self._reporter: threading.Thread | None = None
+
+    def join_reporter(self) -> None:
+        """Wait for the stop report started at the first signal."""
+        if self._reporter is not None:
+            self._reporter.join(REPORT_WAIT_S)
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         self.count += 1
         name = signal.Signals(signum).name
         engine = self.engine
         if self.count == 1:
+            if self.on_first is not None:
+                self._reporter = self.on_first()
             if self.closing:  # the stop, if one was due, is already out
                 return
             if engine is None or engine.interrupt(name):
@@ -264,7 +278,23 @@ def run_experiment(
     """Run ``req``; print the run file's path at the end; return the exit code.
 
     ``on_end``, if given, is called once with how the run ended, after the file is closed
-    (not when the run is refused before it starts: that raises a :class:`UserError`)."""
+    (not when the run is refused before it starts: that raises a :class:`UserError`).
+
+    The run owns the lab's real devices for its whole length (:mod:`labctl.ownership`); a
+    device another process owns refuses the run before anything is touched."""
+    with claims(lab_devices(req.lab.lab), req.command_line) as held:
+        return _run_claimed(req, reporter, out, meter_factory, on_end, held.get("stage"))
+
+
+def _run_claimed(
+    req: RunRequest,
+    reporter: Reporter,
+    out: TextIO,
+    meter_factory: Any,
+    on_end: Callable[[RunEnd], None] | None,
+    stage_claim: Claim | None,
+) -> int:
+    """:func:`run_experiment` once this process owns the rig's devices."""
     from labctl.store import DEFAULT_RESERVE_BYTES, check_disk_space, estimate_run_bytes
 
     p = req.protocol.protocol
@@ -282,7 +312,9 @@ def run_experiment(
         through_drivers=req.through_drivers,
         time_scale=req.time_scale,
     )
-    return _run_on_rig(req, rig, run_id, start, expected, reporter, out, meter_factory, on_end)
+    return _run_on_rig(
+        req, rig, run_id, start, expected, reporter, out, meter_factory, on_end, stage_claim
+    )
 
 
 def check_output_folder(out_dir: Path) -> None:
@@ -309,6 +341,7 @@ def _run_on_rig(
     out: TextIO,
     meter_factory: Any,
     on_end: Callable[[RunEnd], None] | None = None,
+    stage_claim: Claim | None = None,
 ) -> int:
     from labctl.estimate_meter import EstimateMeter
     from labctl.plan import RigTiming, make_plan
@@ -316,6 +349,8 @@ def _run_on_rig(
 
     p = req.protocol.protocol
     signals = _Signals()
+    if stage_claim is not None:
+        signals.on_first = lambda: _report_when_halted(signals, stage_claim, rig)
     engine: Engine | None = None
     writer: Any = None
     publisher: ProgressPublisher | None = None
@@ -375,6 +410,9 @@ def _run_on_rig(
                 note = "; stage stop sent" if halted else f"; stage stop FAILED{why}"
             elif engine is not None:
                 engine.wait_halted()
+            if stage_claim is not None and signals.count:
+                signals.join_reporter()
+                stage_claim.report_stopped(rig.stage)  # if the reporter could not
             if writer is not None and not writer.closed:
                 with contextlib.suppress(Exception):
                     writer.event(
@@ -418,6 +456,20 @@ def _publisher(
         planned_steps=[(s.avalanche, s.name, s.duration_s) for s in plan.steps],
         run_now=run_now,
     )
+
+
+def _report_when_halted(signals: _Signals, claim: Claim, rig: Rig) -> threading.Thread:
+    """Once the engine's stop went out, report the stage at rest to whoever asked."""
+
+    def report() -> None:
+        engine = signals.engine
+        if engine is not None:
+            engine.wait_halted(REPORT_WAIT_S)
+        claim.report_stopped(rig.stage)
+
+    thread = threading.Thread(target=report, name="labctl-stop-report", daemon=True)
+    thread.start()
+    return thread
 
 
 def _connect_devices(rig: Rig) -> None:

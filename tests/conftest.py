@@ -115,3 +115,11 @@ def _no_leaked_threads() -> Iterator[None]:
 def _private_xdg(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     # libgphoto2 persists host-side camera settings under XDG_CONFIG_HOME.
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path_factory.mktemp("xdg")))
+
+
+@pytest.fixture(autouse=True)
+def _private_lock_dir(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Device ownership locks (labctl.ownership), never the machine's /run/lock.
+    monkeypatch.setenv("LABCTL_LOCK_DIR", str(tmp_path_factory.mktemp("locks")))

@@ -91,7 +91,7 @@ def test_stage_info_and_stop_on_an_unreferenced_controller_send_only_queries(
         assert stop.returncode == 0, stop.stderr
         assert "stopped at 0.0000 deg" in stop.stdout
         sent = mnemonics(em.received(mark))
-        assert [m for m in sent if not m.endswith("?")] == ["HLT"], sent
+        assert [m for m in sent if not m.endswith("?") and m != "#5"] == ["HLT"], sent
         assert not any(m in STATE_CHANGING for m in sent)
         assert not em.controller.servo_on and not em.controller.referenced
         # The positive control: stage reference does reference, over the same wire.
