@@ -210,16 +210,34 @@ def _run(args: argparse.Namespace, out: TextIO, reporter: Any, on_end: Any) -> i
 # -- show ----------------------------------------------------------------------------------
 
 
-def _show_lines(run: Any) -> list[str]:
+def _liveness(run: Any) -> Any:
+    """For a run file left ``running``: what its progress file says (stalled or not)."""
+    from labctl.progress import judge, read_progress
+    from labctl.store import run_dir_path
+
+    if run.status != "running":
+        return None
+    return judge(None, read_progress(run_dir_path(run.path)), dt.datetime.now(dt.UTC))
+
+
+def _show_lines(run: Any, liveness: Any = None) -> list[str]:
     import tomllib
 
     import numpy as np
 
+    status = run.status if liveness is None else liveness.status
     lines = [
         f"{run.path}",
-        f"  status     {run.status}" + (f" ({run.reason})" if run.reason else ""),
+        f"  status     {status}" + (f" ({run.reason})" if run.reason else ""),
     ]
-    if run.crashed:
+    if liveness is not None and liveness.status == "stalled":
+        age = liveness.heartbeat_age_s
+        since = f"for {age:.0f} s" if age is not None else "ever"
+        lines.append(
+            f"  note       no heartbeat {since} and the writer is gone: "
+            f"`labctl recover {run.path}` closes it as interrupted"
+        )
+    elif run.crashed:
         lines.append("  note       the writer did not close this file (killed or crashed)")
     try:
         batch = tomllib.loads(run.protocol_text).get("batch", {}).get("name", "?")
@@ -265,8 +283,13 @@ def cmd_show(args: argparse.Namespace, out: TextIO) -> int:
 
     with open_run(args.run) as run:
         report = run.verify() if args.verify else None
+        liveness = _liveness(run)
         if args.json:
             doc = run.summary_dict()
+            if liveness is not None:
+                doc["status"] = liveness.status
+                doc["alive"] = liveness.alive
+                doc["heartbeat_age_s"] = liveness.heartbeat_age_s
             if report is not None:
                 doc["verify"] = {
                     "ok": report.ok,
@@ -279,7 +302,7 @@ def cmd_show(args: argparse.Namespace, out: TextIO) -> int:
             json.dump(doc, out, indent=2)
             out.write("\n")
         else:
-            print("\n".join(_show_lines(run)), file=out)
+            print("\n".join(_show_lines(run, liveness)), file=out)
             if report is not None:
                 verdict = "ok" if report.ok else "DAMAGED"
                 print(
@@ -406,7 +429,14 @@ def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.serve import serve
 
     folders = [Path(d) for d in (args.dirs or ["runs"])]
-    return serve(folders, args.host, args.port, args.token, out)
+    notify = None
+    if args.lab is not None:
+        from labctl.lab import load_lab
+
+        notify = load_lab(args.lab).lab.notify
+        if notify is None:
+            raise UserError(f"{args.lab}: --lab is for its [notify] section, and it has none")
+    return serve(folders, args.host, args.port, args.token, out, notify)
 
 
 # -- parser --------------------------------------------------------------------------------
@@ -514,6 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
     p.add_argument("--port", type=int, default=8048, help="TCP port (8048; 0: any free one)")
     p.add_argument("--token", metavar="T", help="required on every request; needed beyond loopback")
+    p.add_argument(
+        "--lab", metavar="LAB", help="send each stalled run's notice as LAB's [notify] says"
+    )
     p.set_defaults(handler=cmd_serve)
 
     p = sub.add_parser("emulate", help="serve an emulated device (c867) on a pty or TCP port")

@@ -116,6 +116,34 @@ class MonitorSection(_Section):
     )
 
 
+NoticeEvent = Literal["completed", "failed", "aborted", "interrupted", "stalled", "disk_low"]
+NOTICE_EVENTS: tuple[NoticeEvent, ...] = (
+    "completed", "failed", "aborted", "interrupted", "stalled", "disk_low",
+)  # fmt: skip
+
+
+def _argv(value: object) -> object:
+    import shlex
+
+    return shlex.split(value) if isinstance(value, str) else value
+
+
+class NotifySection(_Section):
+    """Who is told when a run ends, stalls or its disk runs low (see :mod:`labctl.notify`)."""
+
+    command: Annotated[list[str], BeforeValidator(_argv)] = Field(
+        default=[],
+        description="program and arguments (a list, or a string split like a shell would, "
+        "never run by a shell); the notice is in its LABCTL_* environment",
+    )
+    apprise: list[str] = Field(default=[], description="apprise URLs (mail, chat...)")
+    events: list[NoticeEvent] = Field(default=list(NOTICE_EVENTS))
+    disk_low_bytes: int = Field(
+        default=5_000_000_000, ge=0, description="free space of the output folder, bytes"
+    )
+    timeout_s: float = Field(default=30.0, gt=0, le=600, allow_inf_nan=False)
+
+
 Occurrence = Annotated[int, Field(ge=1)]
 
 
@@ -227,6 +255,7 @@ class Lab(_Section):
     sim: SimSection = SimSection()
     faults: FaultsSection = FaultsSection()
     monitor: MonitorSection = MonitorSection()
+    notify: NotifySection | None = None
 
     @property
     def simulated(self) -> bool:
@@ -264,6 +293,20 @@ def _semantic(file: str, lab: Lab) -> list[Problem]:
                         file,
                         f"faults.c867.{kind}",
                         'acts on the wire: needs stage.backend = "c867-emulator"',
+                    )
+                )
+    if lab.notify is not None:
+        if lab.notify.command and not lab.notify.command[0]:
+            out.append(Problem(file, "notify.command", "the program name is empty"))
+        if lab.notify.apprise:
+            from labctl.notify import apprise_available
+
+            if not apprise_available():
+                out.append(
+                    Problem(
+                        file,
+                        "notify.apprise",
+                        "needs the apprise package: pip install 'labctl[notify]'",
                     )
                 )
     return out

@@ -193,7 +193,8 @@ class ProgressPublisher:
 
     The runner calls :meth:`step`, :meth:`recorded`, :meth:`snapshot` and :meth:`close`;
     :meth:`start` begins the heartbeat, a thread that rewrites the file every
-    ``heartbeat_s`` real seconds whatever the run is doing. Writes are best effort: a full
+    ``heartbeat_s`` real seconds whatever the run is doing (and then calls ``on_beat``,
+    e.g. a disk-space check). Writes are best effort: a full
     disk must not stop a run the writer can still close. ``wall_now`` gives the real UTC
     time (heartbeats, snapshot pacing), ``run_now`` the run's UTC time (ETA); both are
     injectable for tests.
@@ -210,6 +211,7 @@ class ProgressPublisher:
         planned_steps: list[tuple[int | None, str, float]],
         wall_now: Callable[[], dt.datetime] | None = None,
         run_now: Callable[[], dt.datetime] | None = None,
+        on_beat: Callable[[], None] | None = None,
     ) -> None:
         if not heartbeat_s > 0:
             raise ValueError(f"heartbeat interval must be > 0 s, got {heartbeat_s}")
@@ -219,6 +221,7 @@ class ProgressPublisher:
         self._wall_now = wall_now or (lambda: dt.datetime.now(dt.UTC))
         self._run_now = run_now or self._wall_now
         self._planned = planned_steps
+        self._on_beat = on_beat
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -258,6 +261,8 @@ class ProgressPublisher:
     def _beat_loop(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
             self.beat()
+            if self._on_beat is not None:
+                self._on_beat()
 
     def beat(self) -> None:
         """Rewrite the progress file with a fresh heartbeat."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -51,7 +52,9 @@ from labctl.engine import (
     Reporter,
 )
 from labctl.errors import UserError
-from labctl.lab import SHIPPED, LoadedLab
+from labctl.lab import SHIPPED, LoadedLab, NotifySection
+from labctl.notify import Notice
+from labctl.notify import send as send_notice
 from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
@@ -422,6 +425,9 @@ def _run_on_rig(
                     writer.close(status, reason)
             if publisher is not None:
                 publisher.close(status, reason)
+            notice = Notice(status, run_id, status, reason, req.out_dir / f"{run_id}.h5")
+            for problem in send_notice(req.lab.lab.notify, notice):
+                print(f"labctl run: {problem}", file=sys.stderr)
             rig.close()
             _write_device_logs(rig, req.out_dir / run_id)
     path = req.out_dir / f"{run_id}.h5"
@@ -447,6 +453,7 @@ def _publisher(
     def run_now() -> dt.datetime:
         return start + dt.timedelta(seconds=rig.clock.now_s() - t0)
 
+    run_file = req.out_dir / f"{run_id}.h5"
     return ProgressPublisher(
         Path(writer.run_dir),
         run_id,
@@ -455,6 +462,7 @@ def _publisher(
         n_avalanches=len(p.tilt.angles_deg),
         planned_steps=[(s.avalanche, s.name, s.duration_s) for s in plan.steps],
         run_now=run_now,
+        on_beat=_disk_watch(req.lab.lab.notify, req.out_dir, run_id, run_file),
     )
 
 
@@ -470,6 +478,33 @@ def _report_when_halted(signals: _Signals, claim: Claim, rig: Rig) -> threading.
     thread = threading.Thread(target=report, name="labctl-stop-report", daemon=True)
     thread.start()
     return thread
+
+
+def _disk_watch(
+    section: NotifySection | None, out_dir: Path, run_id: str, run_file: Path
+) -> Callable[[], None] | None:
+    """A check, run at every heartbeat, that sends ``disk_low`` once when the output
+    folder's free space falls below the lab's ``notify.disk_low_bytes``."""
+    if section is None or "disk_low" not in section.events:
+        return None
+    sent = False
+
+    def check() -> None:
+        nonlocal sent
+        if sent:
+            return
+        try:
+            free = shutil.disk_usage(out_dir).free
+        except OSError:
+            return
+        if free < section.disk_low_bytes:
+            sent = True
+            why = (
+                f"{free / 1e9:.2f} GB free in {out_dir} (below {section.disk_low_bytes / 1e9:g} GB)"
+            )
+            send_notice(section, Notice("disk_low", run_id, "running", why, run_file))
+
+    return check
 
 
 def _connect_devices(rig: Rig) -> None:

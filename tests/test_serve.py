@@ -237,3 +237,30 @@ def test_serve_cli_refuses_an_open_bind_in_one_line(tmp_path: Path) -> None:
     )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "--token" in r.stderr
+
+
+def test_the_watch_notifies_each_stalled_run_once(tmp_path: Path) -> None:
+    from labctl.lab import load_lab, shipped_path
+    from labctl.serve import StallWatcher
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    old = (NOW - dt.timedelta(hours=1)).isoformat()
+    root = tmp_path / "runs"
+    make_run(root, "r-stalled", progress=live_progress(pid=dead.pid, heartbeat_utc=old))
+    make_run(root, "r-live", progress=live_progress())
+    sink = tmp_path / "sent.txt"
+    lab = tmp_path / "lab.toml"
+    command = json.dumps([sys.executable, "-c",
+                          "import os, sys; open(sys.argv[1], 'a').write("
+                          "os.environ['LABCTL_RUN_ID'] + ' ' + os.environ['LABCTL_EVENT'] + '\\n')",
+                          str(sink)])  # fmt: skip
+    lab.write_text(shipped_path("sim").read_text() + f"\n[notify]\ncommand = {command}\n")
+    section = load_lab(str(lab)).lab.notify
+    assert section is not None
+    problems: list[str] = []
+    first = StallWatcher(RunIndex([root]), section, problems.append)
+    assert first.look() == ["r-stalled"]
+    assert first.look() == []
+    assert StallWatcher(RunIndex([root]), section, problems.append).look() == []  # a restart
+    assert sink.read_text() == "r-stalled stalled\n" and not problems

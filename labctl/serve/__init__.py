@@ -5,23 +5,30 @@ see :mod:`labctl.progress`), never a live HDF5 file, so it can watch a 48 h run 
 touching it. Loopback by default; a bind beyond loopback needs a token. Why Starlette and
 uvicorn, and uPlot vendored: ``docs/decisions/0005-live-page.md``.
 
-Public API: :func:`serve`, :func:`build_app`, :class:`RunIndex`, :func:`is_loopback`.
+With ``--lab LAB`` the server also watches for stalled runs and sends each one's
+``stalled`` notice once, as the lab file's ``[notify]`` section says.
+
+Public API: :func:`serve`, :func:`build_app`, :class:`RunIndex`, :class:`StallWatcher`,
+:func:`is_loopback`.
 """
 
 from __future__ import annotations
 
 import ipaddress
 import socket
+import sys
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from labctl.errors import UserError
 from labctl.serve._app import build_app
 from labctl.serve._runs import RunIndex, read_inside
+from labctl.serve._watch import StallWatcher
 
-__all__ = ["RunIndex", "build_app", "is_loopback", "read_inside", "serve"]
+if TYPE_CHECKING:
+    from labctl.lab import NotifySection
 
-DEFAULT_PORT = 8048
+__all__ = ["RunIndex", "StallWatcher", "build_app", "is_loopback", "read_inside", "serve"]
 
 
 def is_loopback(host: str) -> bool:
@@ -34,8 +41,16 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def serve(folders: list[Path], host: str, port: int, token: str | None, out: TextIO) -> int:
-    """Serve the page until interrupted; prints the address first (exit code 0)."""
+def serve(
+    folders: list[Path],
+    host: str,
+    port: int,
+    token: str | None,
+    out: TextIO,
+    notify: NotifySection | None = None,
+) -> int:
+    """Serve the page until interrupted; prints the address first (exit code 0). With a
+    ``notify`` section, every run seen stalled is notified once."""
     import uvicorn
 
     for folder in folders:
@@ -63,11 +78,22 @@ def serve(folders: list[Path], host: str, port: int, token: str | None, out: Tex
     print(f"http://{shown}:{bound_port}/{query}", file=out, flush=True)
     print(f"serving the runs in {', '.join(str(f) for f in folders)}; Ctrl-C stops", file=out)
     out.flush()
-    app = build_app(RunIndex(folders), token)
+    index = RunIndex(folders)
+    app = build_app(index, token)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
     server = uvicorn.Server(config)
+    watcher = None
+    if notify is not None:
+        watcher = StallWatcher(index, notify, _complain)
+        watcher.start()
     try:
         server.run(sockets=[sock])
     finally:
+        if watcher is not None:
+            watcher.stop()
         sock.close()
     return 0
+
+
+def _complain(line: str) -> None:
+    print(f"labctl serve: {line}", file=sys.stderr, flush=True)

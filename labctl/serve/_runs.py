@@ -259,6 +259,12 @@ class RunIndex:
                 return data, media
         return None
 
+    def root_of(self, run_id: str) -> Path | None:
+        """The served folder holding ``run_id``, None if there is no such run."""
+        with self._lock:
+            run = self._runs.get(run_id)
+        return None if run is None else run.root
+
     def _known(self, run_id: str) -> None:
         """Look at the folders again if ``run_id`` is not among the runs seen so far."""
         with self._lock:
