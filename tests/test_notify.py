@@ -26,10 +26,11 @@ from labctl.notify import STALL_MARKER, Notice, claim_once, send
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-2.68um.toml")
+KEYS = ("LABCTL_EVENT", "LABCTL_RUN_ID", "LABCTL_STATUS", "LABCTL_REASON", "LABCTL_RUN_FILE")
 WRITER = (
     "import json, os, sys; "
     "open(sys.argv[1], 'a').write(json.dumps({k: v for k, v in os.environ.items() "
-    "if k.startswith('LABCTL_')}) + '\\n')"
+    f"if k in {KEYS!r}}}) + '\\n')"
 )
 
 
