@@ -184,3 +184,22 @@ def test_the_camera_binding_is_an_extra_not_a_requirement() -> None:
     assert not any(d.startswith("gphoto2") for d in project["dependencies"])
     assert project["optional-dependencies"]["camera"] == ["gphoto2>=2.5"]
     assert not any(d.startswith("gphoto2") for d in project["optional-dependencies"]["analysis"])
+
+
+@pytest.mark.skipif(
+    shutil.which("git") is None or version.checkout_root() is None,
+    reason="needs git and a checkout",
+)
+def test_a_run_from_a_checkout_records_its_commit(tmp_path: Path) -> None:
+    from labctl.store import RunWriter, open_run, software_versions
+
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    versions = software_versions()
+    assert versions["labctl_git_commit"] == head
+    assert versions["labctl_git_dirty"] in ("true", "false")
+    with RunWriter("r1", tmp_path, "[batch]\n", {}, 2) as writer:
+        writer.close("completed", "")
+    with open_run(tmp_path / "r1.h5") as run:
+        assert run.versions["labctl_git_commit"] == head

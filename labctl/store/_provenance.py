@@ -11,6 +11,8 @@ are kept as they are:
 
 * ``versions``: ``{"labctl", "python", "numpy", "h5py", "hdf5", "pipython", "gphoto2",
   "libgphoto2", "pydantic", "pillow"}`` → version strings (``"not installed"`` if absent);
+  when labctl runs from a git checkout also ``"labctl_git_commit"`` (the commit hash) and
+  ``"labctl_git_dirty"`` (``"true"`` when tracked files differ from it, else ``"false"``);
 * ``host``, ``platform``: host name and ``platform.platform()``;
 * ``command_line``: the argument vector as a list of strings;
 * ``lab_file_path``, ``lab_file_text``: which lab file described the hardware, verbatim;
@@ -21,6 +23,7 @@ are kept as they are:
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import platform
@@ -30,6 +33,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
 from labctl import __version__
+from labctl.version import SourceRevision, source_revision
 
 NOT_INSTALLED = "not installed"
 
@@ -81,7 +85,17 @@ def software_versions() -> dict[str, str]:
         versions[key] = _dist_version(dist)
     versions["hdf5"] = _hdf5_version()
     versions["libgphoto2"] = _libgphoto2_version()
+    revision = _checkout_revision()
+    if revision is not None:
+        versions["labctl_git_commit"] = revision.commit
+        versions["labctl_git_dirty"] = "true" if revision.dirty else "false"
     return versions
+
+
+@functools.cache
+def _checkout_revision() -> SourceRevision | None:
+    """The checkout's commit, asked of git once per process (two short git calls)."""
+    return source_revision()
 
 
 def _identity(value: _HasAsDict | Mapping[str, Any] | None) -> dict[str, str] | None:
