@@ -131,6 +131,8 @@ class StoreRecorder:
         stage_deg: float,
         theta_true_deg: FloatArray | None,
     ) -> None:
+        from labctl.store import frame_thumbnail
+
         codes = np.array([q.code for q in reading.quality], dtype=np.uint8)
         with self._lock:
             row = self.writer.record(
@@ -142,6 +144,7 @@ class StoreRecorder:
                 theta_true_deg=theta_true_deg,
                 stage_deg=stage_deg,
                 seq=frame.seq,
+                preview=frame_thumbnail(frame.pixels),
             )
             frames = int(self.writer.committed_frames)
         later = self._schedule_s[self._schedule_s > time_s]

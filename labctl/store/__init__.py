@@ -74,6 +74,15 @@ in degrees, pixels of the raw frame)::
                           drum_centre_x_px, drum_centre_y_px, drum_radius_px,
                           roll_offset_deg (D,)
       simulation/         theta_true_deg (n,D) — simulated runs (seed in the provenance)
+      preview/            NXdata: data (n,64,96) uint8 grey thumbnails (@CLASS="IMAGE")
+      instrument/         NXinstrument: stage (NXpositioner), camera (NXdetector), each
+                          with fabrication (NXfabrication) and identity (NXcollection)
+      sample/             NXsample: the protocol's batch and drum numbers
+
+``time_s`` (frames) and ``drum`` are HDF5 dimension scales, attached to every per-frame and
+per-drum dataset when the avalanche is created (netCDF readers see named dimensions); the
+stage log's ``time_s`` is the scale of its own samples. ``theta/`` and ``theta_map/`` carry
+``@SILX_style`` (log time axis for silx and h5web).
 
 Datasets grow by one row per record; a file that crashed may hold one uncommitted row beyond
 ``@n_committed`` (NaN-filled or partly written); :func:`mark_failed` rebuilds the run without
@@ -96,6 +105,7 @@ from labctl.store._layout import (
     check_run_id,
     run_dir_path,
 )
+from labctl.store._nexus import frame_thumbnail
 from labctl.store._provenance import collect_provenance, software_versions
 from labctl.store._reader import Avalanche, Event, IntegrityReport, RunFile, open_run
 from labctl.store._recovery import mark_failed
@@ -123,6 +133,7 @@ __all__ = [
     "decode_line",
     "encode_line",
     "estimate_run_bytes",
+    "frame_thumbnail",
     "mark_failed",
     "open_run",
     "read_journal",

@@ -12,6 +12,7 @@ from pathlib import Path
 from labctl.store._layout import (
     DiskSpaceError,
 )
+from labctl.store._nexus import THUMB_BYTES, THUMB_FRAMES_PER_CHUNK
 
 RECORD_MARGIN_BYTES = 256 * 1024
 """Free space required beyond a frame's size before it is written (metadata, journal)."""
@@ -45,15 +46,16 @@ def estimate_run_bytes(
     ``frame_bytes`` is the expected (or, to be safe, the largest) frame size. Per frame: the
     bytes themselves, 96 B of heap bookkeeping, 41 B per drum (θ, σ, truth, quality and the
     per-drum viewer copies), 60 B of time, seq, size, CRC and stage, and a journal line of
-    200 + 16 B per drum. Per avalanche: object headers, first chunks and chunk indexes,
-    150 KiB + 25 KiB per drum (measured: 172 KiB for 1 drum, 442 KiB for 12). Per stage
+    200 + 16 B per drum, and its grey preview thumbnail (6 KiB). Per avalanche: object
+    headers, first chunks and chunk indexes, 150 KiB + 25 KiB per drum (measured: 172 KiB
+    for 1 drum, 442 KiB for 12), and one whole chunk of thumbnails (192 KiB). Per stage
     sample 16 B plus an 80 B journal line. Fixed: 256 KiB plus the protocol. All times
     1.05. The disk reserve (:data:`DEFAULT_RESERVE_BYTES`) is not included.
     """
     if n_frames < 0 or frame_bytes < 0 or n_drums < 1 or n_avalanches < 0:
         raise ValueError("frames, frame size and avalanches must be >= 0, drums >= 1")
-    per_frame = frame_bytes + 96 + 41 * n_drums + 60 + (200 + 16 * n_drums)
-    per_avalanche = 150 * 1024 + 25 * 1024 * n_drums
+    per_frame = frame_bytes + 96 + 41 * n_drums + 60 + (200 + 16 * n_drums) + THUMB_BYTES
+    per_avalanche = 150 * 1024 + 25 * 1024 * n_drums + THUMB_BYTES * THUMB_FRAMES_PER_CHUNK
     per_stage = 16 + 80
     fixed = 256 * 1024 + protocol_bytes
     total = n_frames * per_frame + n_avalanches * per_avalanche + n_stage_samples * per_stage

@@ -66,6 +66,14 @@ from labctl.store._layout import (
     to_utc_iso,
     utc_now_iso,
 )
+from labctl.store._nexus import (
+    THUMB_HEIGHT_PX,
+    THUMB_WIDTH_PX,
+    create_preview,
+    thumbnail,
+    write_instrument,
+    write_sample,
+)
 from labctl.store._provenance import complete_provenance
 from labctl.store._signals import stop_signals_held
 
@@ -147,6 +155,22 @@ class _Column:
     def truncate(self, n_rows: int) -> None:
         if int(self.dset.id.get_space().shape[0]) > n_rows:
             self.dset.id.set_extent((n_rows, *self.tail))
+
+
+def _dims(dset: Any, *scales: Any) -> None:
+    """Attach one dimension scale per axis of ``dset`` (time first, then drum)."""
+    for axis, scale in enumerate(scales):
+        dset.dims[axis].attach_scale(scale)
+
+
+def viewer_style(axes_scales: Sequence[str]) -> str:
+    """The ``SILX_style`` attribute of an NXdata group: axis scales (``"log"``,
+    ``"linear"``) per axis, under both keys viewers read (silx: ``axes_scale_types``,
+    h5web: ``axes_scale_type``); the signal (θ) on a linear scale."""
+    scales = list(axes_scales)
+    return json.dumps(
+        {"axes_scale_types": scales, "axes_scale_type": scales, "signal_scale_type": "linear"}
+    )
 
 
 def _grow(parent: Any, name: str, dtype: Any, tail: tuple[int, ...], rows: int, **kw: Any) -> Any:
@@ -270,6 +294,7 @@ class RunWriter:
         if reserve_bytes < 0:
             raise ValueError("reserve_bytes must be >= 0")
         self.run_id = run_id
+        self.protocol_text = protocol_text
         self.n_drums = n_drums
         self.out_dir = out_dir
         self.path = run_file_path(self.out_dir, run_id)
@@ -406,6 +431,7 @@ class RunWriter:
                 continue
             if isinstance(value, Mapping):
                 sub = pg.create_group(name)
+                sub.attrs["NX_class"] = "NXcollection"
                 for k, v in value.items():
                     sub.attrs[_h5_name(str(k))] = _attr_value(v)
             elif isinstance(value, str) and ("\n" in value or len(value) > 1024):
@@ -541,6 +567,7 @@ class RunWriter:
         theta_true_deg: ArrayLike | None = None,
         stage_deg: float | None = None,
         seq: int | None = None,
+        preview: ArrayLike | None = None,
     ) -> int:
         """Record one frame and its θ; returns its row in the avalanche once it is on disk.
 
@@ -550,7 +577,9 @@ class RunWriter:
         ``quality``: per drum :class:`Quality` codes (``OK`` requires a finite θ);
         ``theta_true_deg``: per drum ground truth of a simulated run, degrees;
         ``stage_deg``: stage angle at capture, degrees; ``seq``: the camera's frame
-        counter (default: the frame's index in the run, from 0).
+        counter (default: the frame's index in the run, from 0); ``preview``: the frame's
+        thumbnail from :func:`frame_thumbnail` of its decoded pixels (default: decoded here
+        from ``raw``).
 
         The return is the acknowledgement: journal line, data and committed-row counter
         have been flushed and fsynced. Invalid arguments raise ``ValueError`` before
@@ -590,6 +619,11 @@ class RunWriter:
         if math.isinf(stage):
             raise ValueError("stage_deg must be finite (or None)")
         seq_value = self._frames_total if seq is None else int(seq)
+        thumb = thumbnail(bytes(raw)) if preview is None else np.asarray(preview, np.uint8)
+        if thumb.shape != (THUMB_HEIGHT_PX, THUMB_WIDTH_PX):
+            raise ValueError(
+                f"preview must be {THUMB_HEIGHT_PX} x {THUMB_WIDTH_PX} px, got {thumb.shape}"
+            )
         size = int(frame.size)
         crc = zlib.crc32(frame.data)
         free_needed = size + RECORD_MARGIN_BYTES
@@ -628,6 +662,7 @@ class RunWriter:
             cols["theta_deg"].put(row, theta)
             cols["sigma_deg"].put(row, sigma)
             cols["quality"].put(row, q)
+            cols["preview"].put(row, thumb)
             for k in range(self.n_drums):
                 cols[drum_name(k)].put(row, theta[k : k + 1])
                 cols[drum_name(k) + "_errors"].put(row, sigma[k : k + 1])
@@ -837,10 +872,17 @@ class RunWriter:
         th.attrs["axes"] = _str_array(["time_s"])
         th.attrs["time_s_indices"] = np.int64(0)
         th.attrs["title"] = f"θ of each drum, avalanche {index}"
+        th.attrs["SILX_style"] = viewer_style(["log"])
         ts = _grow(th, "time_s", "f8", (), _ROWS_1D, fillvalue=np.nan)
         ts.attrs["units"] = "s"
         ts.attrs["long_name"] = "time since the tilt ended (s)"
         cols["time_s"] = _Column(ts)
+        # Dimension scales, attached now (nothing structural happens while recording), so
+        # netCDF readers (xarray's h5netcdf engine) see named dimensions and coordinates.
+        ts.make_scale("time_s")
+        dr = th.create_dataset("drum", data=np.arange(1, nd + 1, dtype=np.int32))
+        dr.attrs["long_name"] = "drum number"
+        dr.make_scale("drum")
         for key, long_name in (
             ("theta_deg", "free-surface angle θ (deg)"),
             ("sigma_deg", "standard uncertainty of θ (deg)"),
@@ -848,20 +890,24 @@ class RunWriter:
             ds = _grow(th, key, "f8", (nd,), _ROWS_2D, fillvalue=np.nan)
             ds.attrs["units"] = "deg"
             ds.attrs["long_name"] = long_name
+            _dims(ds, ts, dr)
             cols[key] = _Column(ds)
         th["theta_deg"].attrs["sign_convention"] = _THETA_SIGN
         qd = _grow(th, "quality", _QUALITY_DTYPE, (nd,), _ROWS_2D, fillvalue=Quality.MISSING.code)
         qd.attrs["flag_values"] = np.array(list(QUALITY_CODES.values()), dtype=np.uint8)
         qd.attrs["flag_meanings"] = " ".join(QUALITY_CODES)
         qd.attrs["long_name"] = "quality of θ per drum and frame"
+        _dims(qd, ts, dr)
         cols["quality"] = _Column(qd, typed_memory=True)
         for k, dname in enumerate(drums):
             ds = _grow(th, dname, "f8", (), _ROWS_1D, fillvalue=np.nan)
             ds.attrs["units"] = "deg"
             ds.attrs["long_name"] = f"θ drum {k + 1:02d} (deg)"
+            _dims(ds, ts)
             cols[dname] = _Column(ds)
             es = _grow(th, dname + "_errors", "f8", (), _ROWS_1D, fillvalue=np.nan)
             es.attrs["units"] = "deg"
+            _dims(es, ts)
             cols[dname + "_errors"] = _Column(es)
 
         tm = g.create_group(THETA_MAP)
@@ -870,9 +916,10 @@ class RunWriter:
         tm.attrs["axes"] = _str_array(["time_s", "drum"])
         tm.attrs["time_s_indices"] = np.int64(0)
         tm.attrs["drum_indices"] = np.int64(1)
+        tm.attrs["SILX_style"] = viewer_style(["log", "linear"])
         tm["theta_deg"] = th["theta_deg"]
         tm["time_s"] = ts
-        tm.create_dataset("drum", data=np.arange(1, nd + 1, dtype=np.int32))
+        tm["drum"] = dr
 
         fr = g.create_group(FRAMES)
         fr.attrs["NX_class"] = "NXcollection"
@@ -880,19 +927,24 @@ class RunWriter:
         data = _grow(fr, "data", _VLEN_U8, (), _FRAMES_PER_CHUNK)
         data.attrs["format"] = "camera file bytes (JPEG for the Nikon and the simulated camera)"
         cols["frames"] = _Column(data, typed_memory=True)
+        _dims(data, ts)
         fr["time_s"] = ts
         seq = _grow(fr, "seq", "i8", (), _ROWS_1D, fillvalue=-1)
         seq.attrs["long_name"] = "camera frame counter"
+        _dims(seq, ts)
         cols["seq"] = _Column(seq)
         sz = _grow(fr, "size_bytes", "i8", (), _ROWS_1D, fillvalue=-1)
         sz.attrs["units"] = "B"
+        _dims(sz, ts)
         cols["size_bytes"] = _Column(sz)
         crc = _grow(fr, "crc32", "u4", (), _ROWS_1D, fillvalue=0)
         crc.attrs["long_name"] = "CRC-32 (zlib) of the frame bytes"
+        _dims(crc, ts)
         cols["crc32"] = _Column(crc)
         sd = _grow(fr, "stage_deg", "f8", (), _ROWS_1D, fillvalue=np.nan)
         sd.attrs["units"] = "deg"
         sd.attrs["long_name"] = "stage angle at capture (NaN if not known)"
+        _dims(sd, ts)
         cols["stage_deg"] = _Column(sd)
 
         st = g.create_group(STAGE)
@@ -907,6 +959,11 @@ class RunWriter:
             ds.attrs["units"] = units
             ds.attrs["long_name"] = long_name
             stage_cols[key] = _Column(ds)
+        # The stage log has its own time axis (stage samples, not frames).
+        st_t = st["time_s"]
+        st_t.make_scale("time_s")
+        _dims(st["position_deg"], st_t)
+        st["drum"] = dr
         for key, values, units in (
             ("drum_centre_x_px", geometry.centre_x_px, "pixel"),
             ("drum_centre_y_px", geometry.centre_y_px, "pixel"),
@@ -915,7 +972,11 @@ class RunWriter:
         ):
             ds = st.create_dataset(key, data=np.asarray(values, dtype=np.float64))
             ds.attrs["units"] = units
+            _dims(ds, dr)
         st["roll_offset_deg"].attrs["long_name"] = "camera roll relative to gravity (deg)"
+        write_instrument(g, self.provenance, st)
+        write_sample(g, self.protocol_text)
+        cols["preview"] = _Column(create_preview(g, ts))
         state = _AvalancheState(index, g, th, st, cols, stage_cols)
         if self.simulated:
             sim = g.create_group(SIMULATION)
@@ -923,6 +984,9 @@ class RunWriter:
             ds = _grow(sim, "theta_true_deg", "f8", (nd,), _ROWS_2D, fillvalue=np.nan)
             ds.attrs["units"] = "deg"
             ds.attrs["long_name"] = "true θ of the simulated pile (deg)"
+            _dims(ds, ts, dr)
+            sim["time_s"] = ts
+            sim["drum"] = dr
             state.truth = _Column(ds)
         return state
 
