@@ -315,6 +315,15 @@ def cmd_show(args: argparse.Namespace, out: TextIO) -> int:
     return 0 if report is None or report.ok else 1
 
 
+# -- export --------------------------------------------------------------------------------
+
+
+def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl.export import run
+
+    return run(args.run, args.csv, args.netcdf, args.avalanche, out)
+
+
 # -- estimate ------------------------------------------------------------------------------
 
 
@@ -509,6 +518,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="check every frame's CRC-32 and every row against the journal (exit 1 if damaged)",
     )
     p.set_defaults(handler=cmd_show)
+
+    p = sub.add_parser(
+        "export", help="a run file's θ per frame as CSV or NetCDF (committed rows only)"
+    )
+    p.add_argument("run", metavar="RUN.h5")
+    p.add_argument("--csv", metavar="FILE", help="CSV file, - for stdout (the default)")
+    p.add_argument("--netcdf", metavar="FILE", help="netCDF-4 file")
+    p.add_argument("--avalanche", type=int, metavar="N", help="only avalanche N (1, 2, ...)")
+    p.set_defaults(handler=cmd_export)
 
     p = sub.add_parser(
         "analyze", help="the physics from run files: θ_c, creep slopes, α, τ, heat maps"
