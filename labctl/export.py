@@ -58,9 +58,9 @@ def _number(v: float) -> str:
 
 def csv_rows(avalanches: Sequence[Any], n_drums: int, with_truth: bool) -> Iterator[list[str]]:
     """One list of fields per committed frame."""
-    from labctl.store import Quality
+    from labctl.quality import Quality
 
-    labels = [q.label for q in sorted(Quality)]
+    labels = {q.code: q.value for q in Quality}
     for av in avalanches:
         truth = av.theta_true_deg
         for i in range(av.n_frames):
@@ -93,7 +93,7 @@ def write_netcdf(run: Any, path: Path, only: int | None = None) -> int:
     """Write the NetCDF file of ``run`` to ``path``; returns the number of frames."""
     import h5netcdf
 
-    from labctl.store import Quality
+    from labctl.quality import QUALITY_CODES
 
     avalanches = _avalanches(run, only)
     nd = int(run.n_drums)
@@ -139,8 +139,8 @@ def write_netcdf(run: Any, path: Path, only: int | None = None) -> int:
             v.attrs.update({"units": "deg", "long_name": long_name})
         q = nc.create_variable("quality", ("frame", "drum"), data=quality)
         q.attrs["long_name"] = "quality of θ"
-        q.attrs["flag_values"] = np.array([int(c) for c in sorted(Quality)], dtype=np.uint8)
-        q.attrs["flag_meanings"] = " ".join(c.label for c in sorted(Quality))
+        q.attrs["flag_values"] = np.array(list(QUALITY_CODES.values()), dtype=np.uint8)
+        q.attrs["flag_meanings"] = " ".join(QUALITY_CODES)
         if run.simulated:
             truth = stack(
                 lambda av: (
