@@ -38,9 +38,9 @@ from labctl.analysis.figures import (
     theta_figure,
 )
 from labctl.analysis.runs import Analysis, RunResult, analyze_run, combine
+from labctl.backends import sample_config
 from labctl.cli import main
 from labctl.clock import VirtualClock
-from labctl.rig import _sample_config
 from labctl.store import open_run
 from simulators.kinematics import AxisKinematics
 from simulators.world import World
@@ -82,7 +82,7 @@ def world_truth(path: Path, run: RunResult) -> tuple[float, float, float]:
     with open_run(path) as rf:
         seed = rf.seed
     clock = VirtualClock()
-    world = World(_sample_config(run.protocol), AxisKinematics(clock), clock, seed or 0)
+    world = World(sample_config(run.protocol), AxisKinematics(clock), clock, seed or 0)
     return (
         float(np.degrees(world.theta_c_rad).mean()),
         float(1.0 / np.mean(1.0 / world.alpha)),

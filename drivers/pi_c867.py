@@ -41,10 +41,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NoReturn, TypeVar
+from typing import Any, NoReturn, Protocol, TypeVar
 
 from pipython import GCSDevice, GCSError
 from pipython.pidevice.interfaces.pigateway import PIGateway
@@ -133,6 +134,27 @@ class _LinkSilentError(Exception):
     """No complete reply within the reply timeout during a raw exchange."""
 
 
+class C867Section(Protocol):
+    """The lab file's ``[stage]`` fields the C-867 driver reads (``labctl.lab.StageSection``
+    has them); times in seconds."""
+
+    @property
+    def backend(self) -> str: ...
+    @property
+    def port(self) -> str: ...
+    @property
+    def baud(self) -> int: ...
+    @property
+    def host(self) -> str: ...
+    @property
+    def tcp_port(self) -> int: ...
+    @property
+    def reply_timeout_s(self) -> float: ...
+    @property
+    def force_reference(self) -> bool: ...
+    def limits(self) -> StageLimits: ...
+
+
 class C867Stage(Stage):
     """PI M-660 rotation stage on a C-867 (GCS 2.0) via pipython.
 
@@ -205,6 +227,37 @@ class C867Stage(Stage):
         make_ready and by every move)."""
         self._ramp_set = False
         """True once the controller's ACC/DEC are the lab's."""
+
+    @classmethod
+    def from_section(
+        cls,
+        section: C867Section,
+        clock: Clock,
+        *,
+        serial_port: str | None = None,
+        tcp_port: int | None = None,
+        link_clock: Clock | None = None,
+    ) -> C867Stage:
+        """The driver as the lab's ``[stage]`` section describes it (no connection yet).
+
+        The link is the section's (``c867``: serial ``port`` at ``baud``; ``c867-tcp``:
+        ``host``:``tcp_port``) unless ``serial_port`` (a pty) or ``tcp_port`` (on
+        127.0.0.1) names an emulator's; ``link_clock`` as in the constructor."""
+        make = functools.partial(
+            cls,
+            limits=section.limits(),
+            clock=clock,
+            reply_timeout_s=section.reply_timeout_s,
+            force_reference=section.force_reference,
+            link_clock=link_clock,
+        )
+        if serial_port is not None:
+            return make(serial_port)
+        if tcp_port is not None:
+            return make(host="127.0.0.1", tcp_port=tcp_port)
+        if section.backend == "c867":
+            return make(section.port, baudrate=section.baud)
+        return make(host=section.host, tcp_port=section.tcp_port)
 
     @property
     def where(self) -> str:

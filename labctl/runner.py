@@ -257,10 +257,10 @@ def _provenance(req: RunRequest, rig: Rig) -> dict[str, Any]:
     from labctl.store import collect_provenance
 
     extra: dict[str, Any] = {"rig": rig.kind, "lab_source": req.lab.source}
-    if "time_scale" in rig.notes:
-        extra["time_scale"] = rig.notes["time_scale"]
-    if "emulator_port" in rig.notes:
-        extra["emulator_port"] = rig.notes["emulator_port"]
+    if rig.time_scale is not None:
+        extra["time_scale"] = rig.time_scale
+    if rig.emulator_port is not None:
+        extra["emulator_port"] = rig.emulator_port
     lab_path = "" if req.lab.source in SHIPPED else str(Path(req.lab.source).resolve())
     return collect_provenance(
         lab_file_text=req.lab.text,

@@ -66,6 +66,7 @@ from simulators.c867_model import (
     C867Model,
     GcsError,
     ParamValue,
+    SimTimingSection,
 )
 from simulators.faults import C867Faults, C867FaultScript
 from simulators.kinematics import AxisKinematics
@@ -600,6 +601,19 @@ class C867Emulator:
         self._disconnect_requested = False
         self._link_dropped = threading.Event()
         self._closed = False
+
+    @classmethod
+    def from_section(
+        cls, sim: SimTimingSection, kinematics: AxisKinematics, faults: C867Faults | None
+    ) -> C867Emulator:
+        """The emulated controller the lab describes, on ``kinematics`` (and its clock):
+        ``[sim]`` ``reference_duration_s`` and the lab's C-867 ``faults`` (not started)."""
+        return cls(
+            kinematics.clock,
+            kinematics=kinematics,
+            config=C867Config(reference_duration_s=sim.reference_duration_s),
+            faults=faults,
+        )
 
     # -- lifecycle -----------------------------------------------------------------------
     def start_pty(self) -> str:

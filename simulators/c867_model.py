@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 from drivers.stage import M660_MAX_SPEED_DEG_S
 from labctl.clock import Clock
@@ -124,6 +124,13 @@ class C867Config:
             raise ValueError("velocity must be in (0, max_velocity]")
         if self.settling_time_s < 0 or self.reference_duration_s < 0:
             raise ValueError("settling and reference durations must be >= 0 s")
+
+
+class SimTimingSection(Protocol):
+    """The lab file's ``[sim]`` field the modelled C-867 reads (seconds)."""
+
+    @property
+    def reference_duration_s(self) -> float: ...
 
 
 @dataclass

@@ -14,9 +14,10 @@ A capture takes the picture at the clock's current time ``t`` (the frame's ``tim
 renders the world at ``t`` with the current exposure (brightness ∝ shutter × ISO / f²;
 the camera sits on a microscope port without a lens, so ``f_number`` stays ``None``
 unless set), encodes a greyscale JPEG with Pillow, then spends ``latency_s`` on the clock
-(transfer and download) before returning. The frame carries the world's truth in
-``metadata["theta_true_deg"]`` (tuple of floats, NaN where no pile has formed), together
-with the phases, the image-frame truth and the camera roll.
+(transfer and download) before returning. The frame's ``time_s`` is the moment the world
+was rendered, so the world's truth of a frame is ``world.true_theta_deg(frame.time_s)``
+(:meth:`simulators.bench.Bench.truth`, the one route of the truth into run files); the
+metadata carries the phases, the camera roll and the render scale.
 
 Faults come from :class:`simulators.faults.CameraFaults` and raise the
 :mod:`drivers.errors` classes with libgphoto2's codes.
@@ -28,7 +29,7 @@ import io
 import math
 import threading
 from dataclasses import replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -86,6 +87,15 @@ def _matching_shutter(shutter_s: float) -> float | None:
     return None
 
 
+class SimCameraSection(Protocol):
+    """The lab file's ``[sim]`` fields the simulated camera reads."""
+
+    @property
+    def jpeg_quality(self) -> int: ...
+    @property
+    def capture_latency_s(self) -> float: ...
+
+
 class SimCamera(Camera):
     """A simulated D7100 on the microscope, rendering ``renderer``'s world.
 
@@ -122,6 +132,20 @@ class SimCamera(Camera):
         self._connected = False
         self._away_until_s = -math.inf
         self._seq = 0
+
+    @classmethod
+    def from_section(
+        cls, sim: SimCameraSection, renderer: Renderer, clock: Clock, faults: CameraFaults
+    ) -> SimCamera:
+        """The simulated camera the lab describes, photographing ``renderer``: ``[sim]``
+        ``jpeg_quality`` and ``capture_latency_s``, the lab's camera ``faults``."""
+        return cls(
+            renderer,
+            clock,
+            jpeg_quality=sim.jpeg_quality,
+            latency_s=sim.capture_latency_s,
+            faults=faults,
+        )
 
     # ---------------------------------------------------------------- session
 
@@ -288,8 +312,6 @@ class SimCamera(Camera):
             raw = encode_jpeg(pixels, quality.get(s.image_quality or "", self.jpeg_quality))
             ws = self.renderer.world.state(t_s)
             metadata: dict[str, Any] = {
-                "theta_true_deg": tuple(float(v) for v in ws.theta_deg),
-                "theta_image_deg": tuple(float(v) + self.renderer.roll_deg for v in ws.theta_deg),
                 "phase": ws.phase,
                 "roll_deg": self.renderer.roll_deg,
                 "render_scale": self.renderer.config.scale,

@@ -20,6 +20,7 @@ Angles are degrees, speeds deg/s, times seconds on the injected clock.
 from __future__ import annotations
 
 import threading
+from typing import Protocol
 
 from drivers.errors import (
     MotionError,
@@ -37,12 +38,21 @@ from simulators.c867_model import (
     C867Config,
     C867Model,
     GcsError,
+    SimTimingSection,
 )
 from simulators.faults import C867Faults, C867FaultScript
 from simulators.kinematics import AxisKinematics
 
 MOTION_ERROR_CODE = E_MOTION_ERROR
 """GCS code of a motion error (following error too large, servo switched off)."""
+
+
+class SimStageSection(Protocol):
+    """The lab file's ``[stage]`` fields the simulated stage reads."""
+
+    @property
+    def force_reference(self) -> bool: ...
+    def limits(self) -> StageLimits: ...
 
 
 class SimStage(Stage):
@@ -109,6 +119,27 @@ class SimStage(Stage):
             self._faults.attach(self.model, _Link(self))
         self._lock = threading.RLock()
         self._connected = False
+
+    @classmethod
+    def from_section(
+        cls,
+        stage: SimStageSection,
+        sim: SimTimingSection,
+        kinematics: AxisKinematics,
+        faults: C867Faults | None = None,
+    ) -> SimStage:
+        """The simulated stage the lab describes, turning ``kinematics`` (on its clock):
+        ``[stage]`` soft limits, speeds and ``force_reference``, ``[sim]``
+        ``reference_duration_s``, the lab's C-867 ``faults``."""
+        stage_ = cls(
+            kinematics.clock,
+            stage.limits(),
+            kinematics=kinematics,
+            reference_duration_s=sim.reference_duration_s,
+            faults=faults,
+        )
+        stage_.force_reference = stage.force_reference
+        return stage_
 
     # -- lifecycle ---------------------------------------------------------------------
     def connect(self) -> None:

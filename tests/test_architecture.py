@@ -1,7 +1,7 @@
 """Dependencies point one way: labctl → drivers (interfaces) ← simulators.
 
-* runtime code in ``labctl`` never imports ``simulators``, except ``labctl.rig``, the one
-  place that builds backends from a lab file;
+* runtime code in ``labctl`` never imports ``simulators``, except ``labctl.backends``, the
+  one place that builds backends from a lab file;
 * ``drivers`` imports neither ``simulators`` nor ``labctl`` — except ``labctl.clock``, the
   leaf module of injected time that drivers and simulators share
   (docs/decisions/0002-dependency-direction.md);
@@ -35,7 +35,7 @@ def test_labctl_reaches_simulators_only_through_rig() -> None:
     offenders = {
         path: sorted(m for m in mods if m.split(".")[0] == "simulators")
         for path, mods in modules("labctl").items()
-        if path != "labctl/rig.py"
+        if path != "labctl/backends.py"
     }
     assert {k: v for k, v in offenders.items() if v} == {}
 

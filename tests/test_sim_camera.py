@@ -50,12 +50,14 @@ def test_capture_renders_the_world_now_and_spends_the_latency() -> None:
     assert np.array_equal(frame.pixels, decode_image(frame.raw))
     rendered = cam.renderer.render(t0, shutter_s=1 / 125, iso=200, seq=0)
     assert float(np.abs(frame.pixels.astype(np.int16) - rendered).mean()) < 2.0
-    assert frame.metadata["theta_true_deg"] == tuple(world.true_theta_deg(t0))
+    assert "theta_true_deg" not in frame.metadata  # the truth's one route: Bench.truth
     assert frame.metadata["phase"] == ("pile",) * 12
     assert frame.stage_angle_deg == pytest.approx(15.0)
     assert frame.exposure_s == pytest.approx(1 / 125) and frame.iso == 200
     # Truth moves with time: the second frame was taken 0.25 s later, the piles relaxed.
-    assert second.metadata["theta_true_deg"] != frame.metadata["theta_true_deg"]
+    assert not np.array_equal(
+        world.true_theta_deg(second.time_s), world.true_theta_deg(frame.time_s)
+    )
 
 
 def test_identity_and_determinism() -> None:

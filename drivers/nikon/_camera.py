@@ -141,6 +141,18 @@ class _Attempts:
     warnings: list[str] = field(default_factory=list)
 
 
+class NikonSection(Protocol):
+    """The lab file's ``[camera]`` fields the Nikon backend reads (``labctl.lab.CameraSection``
+    has them)."""
+
+    @property
+    def model(self) -> str: ...
+    @property
+    def serial(self) -> str: ...
+    @property
+    def session_capture_limit(self) -> int | None: ...
+
+
 class NikonCamera(Camera):
     """Nikon D7100 (or libgphoto2's virtual camera) through python-gphoto2, in a worker.
 
@@ -238,6 +250,17 @@ class NikonCamera(Camera):
         self._events: deque[CameraEvent] = deque(maxlen=1000)
         # A camera dropped without close() must not leave its worker holding the USB device.
         weakref.finalize(self, _kill_workers, self._worker_slot)
+
+    @classmethod
+    def from_section(cls, section: NikonSection, clock: Clock) -> NikonCamera:
+        """The camera the lab's ``[camera]`` section names (no connection yet): its model,
+        its serial number (empty: any body) and its session recycling."""
+        return cls(
+            accept_models=(section.model,),
+            serial=section.serial or None,
+            clock=clock,
+            session_capture_limit=section.session_capture_limit,
+        )
 
     @property
     def _worker(self) -> Worker | None:

@@ -155,9 +155,7 @@ class RecordPipeline:
             while (item := work.get()) is not None:
                 frame = item.frame
                 reading = self.meter.measure(frame, item.meter_stage_deg)
-                truth = frame.metadata.get("theta_true_deg")
-                if truth is None and self.truth is not None:
-                    truth = self.truth(frame)
+                truth = self.truth(frame) if self.truth is not None else None
                 self.recorder.record(
                     time_s=item.t_rel_s,
                     frame=frame,
