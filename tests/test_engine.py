@@ -18,7 +18,7 @@ from drivers.errors import CameraBusyError, CameraError
 from drivers.stage import Stage, StageIdentity, StageLimits
 from labctl.clock import VirtualClock
 from labctl.engine import Calibration, DrumReading, Engine, EngineOptions
-from labctl.protocol import capture_times_s, load_protocol
+from labctl.protocol import Record, load_protocol
 from labctl.quality import Quality
 from labctl.report import QuietReporter
 
@@ -32,6 +32,7 @@ class FakeStage(Stage):
     def __init__(self, clock: VirtualClock) -> None:
         super().__init__(StageLimits(), clock)
         self.log: list[tuple[float, str, float]] = []
+        self.arrivals: list[float] = []  # clock time each move comes to rest
         self._pos = 0.0
         self._target = 0.0
         self._arrive = 0.0
@@ -85,6 +86,7 @@ class FakeStage(Stage):
             target_deg - self._pos, speed_deg_s
         )
         self.log.append((self.clock.now_s(), "move", target_deg))
+        self.arrivals.append(self._arrive)
 
 
 class FakeCamera(Camera):
@@ -126,7 +128,8 @@ class FakeCamera(Camera):
 
 
 class FakeMeter:
-    """θ decays from the tilt like 10°/(1 + t/100 s); drums are 3."""
+    """θ is the tilt (stage angle less the calibrated base) divided by 1 + t/1000 s, t the
+    frame's clock time, s; drums are 3."""
 
     n_drums = 3
 
@@ -196,6 +199,18 @@ def make(overrides: list[str], fail_at: set[int] | None = None) -> tuple[Any, ..
     return eng, loaded, clock, stage, camera, meter, rec, rep
 
 
+def expected_log_schedule_s(r: Record) -> list[float]:
+    """Capture times of a log schedule: geometric from ``first_s`` to ``duration_s``, each
+    pushed to ``min_interval_s`` after the one before where it would come sooner."""
+    assert r.schedule == "log"
+    ratio = (r.duration_s / r.first_s) ** (1 / (r.frames - 1))
+    times: list[float] = []
+    for i in range(r.frames):
+        t = r.first_s * ratio**i
+        times.append(max(t, times[-1] + r.min_interval_s) if times else t)
+    return times
+
+
 def test_step_order_and_schedule() -> None:
     eng, loaded, _clock, stage, camera, _meter, rec, rep = make(["record.frames=40"])
     out = eng.run()
@@ -209,17 +224,20 @@ def test_step_order_and_schedule() -> None:
         (1, "record"),
         (None, "finish"),
     ]
-    # Captures at the scheduled times after the tilt ended (zero frame first).
-    tilt_end = eng._tilt_end_s
-    got = np.asarray(camera.times[1:]) - tilt_end
-    want = capture_times_s(loaded.protocol.record)
-    assert np.allclose(got, want, atol=1e-9)
-    assert [r["time_s"] for r in rec.records] == pytest.approx(list(want))
+    # Captures at the scheduled times after the tilt ended (zero frame first), the schedule
+    # worked out here from the protocol's numbers.
+    want = expected_log_schedule_s(loaded.protocol.record)
+    assert want[0] == 0.2 and want[-1] == pytest.approx(172_800.0)  # 0.2 s … 48 h
+    assert [r["time_s"] for r in rec.records] == pytest.approx(want, abs=1e-9)
+    # t = 0 is when the tilt came to rest, seen by one on-target poll (10 ms) at most.
+    tilt_end = np.asarray(camera.times[1:]) - np.asarray(want)
+    assert np.ptp(tilt_end) < 1e-6
+    assert stage.arrivals[1] <= tilt_end[0] <= stage.arrivals[1] + 0.0101
     # Stir by 3 turns, tilt to +15° relative to the stirred base, then back to 0.
     moves = [t for (_, kind, t) in stage.log if kind == "move"]
     assert moves == [1080.0, 1095.0, 0.0]
     # The sediment wait lasted the protocol's duration.
-    assert tilt_end > loaded.protocol.sediment.duration_s
+    assert tilt_end[0] > loaded.protocol.sediment.duration_s
 
 
 def test_series_of_theta_start_stirs_again() -> None:
