@@ -429,6 +429,19 @@ def cmd_emulate(args: argparse.Namespace, out: TextIO) -> int:
     return serve_emulator("tcp" if args.tcp is not None else "pty", args.tcp, out)
 
 
+# -- recover -------------------------------------------------------------------------------
+
+
+def cmd_recover(args: argparse.Namespace, out: TextIO) -> int:
+    from pathlib import Path
+
+    from labctl.lab import load_lab
+    from labctl.recover import recover
+
+    lab = load_lab(args.lab) if args.lab is not None else None
+    return recover(Path(args.run), lab, out)
+
+
 # -- serve ---------------------------------------------------------------------------------
 
 
@@ -556,6 +569,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="info as one JSON object")
     _add_lab(p)
     p.set_defaults(handler=cmd_camera)
+
+    p = sub.add_parser("recover", help="close a run whose writer died as interrupted")
+    p.add_argument("run", metavar="RUN.h5")
+    p.add_argument(
+        "--lab", metavar="LAB", help="send the interrupted notice as LAB's [notify] says"
+    )
+    p.set_defaults(handler=cmd_recover)
 
     p = sub.add_parser("serve", help="a live web page and JSON API of the runs in folders")
     p.add_argument("dirs", nargs="*", metavar="DIR", help="folders of run files (runs)")

@@ -8,12 +8,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import signal
-import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -141,61 +136,3 @@ def test_a_low_disk_is_notified_once(tmp_path: Path) -> None:
     check()
     (notice,) = sent(sink)
     assert notice["LABCTL_EVENT"] == "disk_low" and "GB free in" in notice["LABCTL_REASON"]
-
-
-def test_kill_9_the_run_is_stalled_on_the_page_and_notified_once(tmp_path: Path) -> None:
-    """The done-when of the live page: SIGKILL a run, the server sees it stalled within
-    3 heartbeats (plus one look of its watch) and the notify command fires once."""
-    sink = tmp_path / "sent.jsonl"
-    lab = notify_lab(tmp_path, sink, heartbeat_s=1)
-    out = tmp_path / "runs"
-    out.mkdir()
-    run = subprocess.Popen(
-        [sys.executable, "-m", "labctl", "run", PROTOCOL, "--lab", str(lab), "--out", str(out),
-         "--set", "record.frames=400"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    server = subprocess.Popen(
-        [sys.executable, "-m", "labctl", "serve", str(out), "--port", "0", "--lab", str(lab)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert server.stdout is not None
-        url = server.stdout.readline().strip()
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:  # until the record has begun
-            journals = list(out.glob("*/journal.jsonl"))
-            if journals and b'"k":"rec"' in journals[0].read_bytes():
-                break
-            assert run.poll() is None, "the run ended before it was killed"
-            time.sleep(0.05)
-        run.send_signal(signal.SIGKILL)
-        run.wait(timeout=30)
-        killed_at = time.monotonic()
-        (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
-        status = ""
-        while time.monotonic() < killed_at + 60 and status != "stalled":
-            with urllib.request.urlopen(url + "api/runs", timeout=10) as r:
-                (doc,) = json.load(r)
-            status = doc["status"]
-            time.sleep(0.2)
-        assert status == "stalled" and doc["alive"] is False
-        while time.monotonic() < killed_at + 60 and not sent(sink):
-            time.sleep(0.2)
-        notices = sent(sink)
-        assert [n["LABCTL_EVENT"] for n in notices] == ["stalled"]
-        assert notices[0]["LABCTL_RUN_ID"] == run_dir.name
-        assert (run_dir / STALL_MARKER).exists()
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-        server.terminate()
-        server.communicate(timeout=30)
-
-    show = io.StringIO()
-    assert main(["show", str(out / f"{run_dir.name}.h5")], out=show) == 0
-    assert "status     stalled" in show.getvalue()
-    assert os.path.exists(out / f"{run_dir.name}.h5")

@@ -108,7 +108,7 @@ from labctl.store._layout import (
 from labctl.store._nexus import frame_thumbnail
 from labctl.store._provenance import collect_provenance, software_versions
 from labctl.store._reader import Avalanche, Event, IntegrityReport, RunFile, open_run
-from labctl.store._recovery import mark_failed
+from labctl.store._recovery import Interruption, mark_failed, mark_interrupted
 from labctl.store._writer import RunWriter, WriterStats
 
 __all__ = [
@@ -119,6 +119,7 @@ __all__ = [
     "DrumGeometry",
     "Event",
     "IntegrityReport",
+    "Interruption",
     "Journal",
     "JournalWriter",
     "Quality",
@@ -135,6 +136,7 @@ __all__ = [
     "estimate_run_bytes",
     "frame_thumbnail",
     "mark_failed",
+    "mark_interrupted",
     "open_run",
     "read_journal",
     "run_dir_path",

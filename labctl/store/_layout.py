@@ -22,8 +22,10 @@ from numpy.typing import ArrayLike, NDArray
 FORMAT_VERSION = 1
 """Version of the run-file layout below; readers refuse a newer major layout."""
 
-RunStatus = Literal["running", "completed", "aborted", "failed"]
-FINAL_STATUSES: tuple[RunStatus, ...] = ("completed", "aborted", "failed")
+RunStatus = Literal["running", "completed", "aborted", "failed", "interrupted"]
+FINAL_STATUSES: tuple[RunStatus, ...] = ("completed", "aborted", "failed", "interrupted")
+"""``interrupted``: the writer died and ``labctl recover`` closed the file (every frame
+recorded until then kept); ``labctl resume`` can continue it."""
 ALL_STATUSES: tuple[RunStatus, ...] = ("running", *FINAL_STATUSES)
 
 PROTOCOL = "protocol"

@@ -1,18 +1,26 @@
-"""Explicit recovery of a crashed run: :func:`mark_failed` rebuilds it through the writer."""
+"""Explicit recovery of a crashed run: :func:`mark_failed` rebuilds it through the writer;
+:func:`mark_interrupted` closes it in place as ``interrupted`` (frames and rows untouched)."""
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 import os
 import shutil
 from contextlib import suppress
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+
+import h5py
+import numpy as np
 
 from labctl.store._disk import RECORD_MARGIN_BYTES, check_disk_space, fsync_dir
 from labctl.store._journal import encode_line
 from labctl.store._layout import (
+    EVENTS,
     JOURNAL_NAME,
+    N_COMMITTED,
     RESERVE_NAME,
     RunFileError,
     run_dir_path,
@@ -153,3 +161,130 @@ def mark_failed(
         return crashed
     crashed.unlink()
     return None
+
+
+@dataclass(frozen=True)
+class Interruption:
+    """What :func:`mark_interrupted` found and wrote."""
+
+    reason: str
+    frames: int
+    """Frames recorded before the writer died (all kept)."""
+    last_frame_utc: str
+    """When the last recorded frame was taken ("" if none was)."""
+    avalanche: int
+    """The avalanche the last frame belongs to (0 if none)."""
+    last_time_s: float
+    """Its time since that avalanche's tilt, s (NaN if none)."""
+
+
+def _last_frame(src: RunFile) -> tuple[int, float, str]:
+    """``(avalanche, time_s, utc)`` of the last recorded frame, or ``(0, nan, "")``."""
+    for av in reversed(src.avalanches):
+        if av.n_frames:
+            t = float(av.time_s[-1])
+            start = dt.datetime.fromisoformat(av.start_time)
+            utc = (start + dt.timedelta(seconds=t)).isoformat(timespec="microseconds")
+            return av.index, t, utc
+    return 0, math.nan, ""
+
+
+def _append_journal(journal: Path, *lines: dict[str, object]) -> None:
+    if not journal.exists():
+        return
+    fd = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+    try:
+        # Start on a fresh line in case the crash tore the last one.
+        os.write(fd, b"\n" + b"".join(encode_line(x) for x in lines))
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def mark_interrupted(path: str | os.PathLike[str], why: str) -> Interruption:
+    """Close a run whose writer died (status ``"running"``) as ``"interrupted"``, in place.
+
+    Every committed frame and row stays exactly as it is: only the root's ``status``,
+    ``reason``, ``end_time`` and ``recovery`` attributes, the ``end_time`` of the avalanche
+    that was open, and one more ``recovery`` event change. The reason names ``why`` and
+    the time of the last frame; the journal gets the event and a ``close`` line; the disk
+    reserve is removed. The committed data is checked (frame CRCs, rows against the
+    journal) first; a failed check raises and leaves the file untouched.
+
+    Raises :class:`RunFileError` if the file is not a run left ``running``, is still open by
+    a live writer (HDF5's lock) or fails its checks.
+    """
+    p = Path(path)
+    run_dir = run_dir_path(p)
+    with open_run(p) as src:
+        if src.status != "running":
+            raise RunFileError(
+                f"{p}: status is {src.status!r}; only a run left 'running' by a writer that "
+                "died can be recovered"
+            )
+        report = src.verify()
+        if not report.ok:
+            raise RunFileError(
+                f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
+                f"journal mismatches {list(report.journal_mismatches)[:5]}); the file is left "
+                "as it is"
+            )
+        frames = src.n_frames
+        av_index, last_t, last_utc = _last_frame(src)
+        open_avalanche = next((av.index for av in reversed(src.avalanches) if not av.end_time), 0)
+    if frames:
+        reason = (
+            f"{why}; last frame {frames} at {last_utc} (avalanche {av_index}, t = {last_t:.1f} s)"
+        )
+    else:
+        reason = f"{why}; no frame was recorded"
+    now = utc_now_iso()
+    end = last_utc or now
+    note = f"closed as interrupted on {now} by labctl recover: {reason}"
+    try:
+        f = h5py.File(p, "r+", libver=("earliest", "v110"))
+    except Exception as exc:  # the lock of a live writer, most likely
+        raise RunFileError(f"{p}: cannot be opened for recovery ({exc})") from exc
+    try:
+        ev = f[EVENTS]
+        row = int(ev.attrs[N_COMMITTED])
+        for name, value in (
+            ("time_s", math.nan),
+            ("utc", now),
+            ("avalanche", 0),
+            ("step", "recovery"),
+            ("message", note),
+        ):
+            ds = ev[name]
+            ds.resize(row + 1, axis=0)
+            ds[row] = value
+        ev.attrs.modify(N_COMMITTED, np.int64(row + 1))
+        for index in range(1, int(f.attrs["n_avalanches"]) + 1):
+            g = f[f"avalanche_{index:02d}"]
+            if index == open_avalanche and not str(g.attrs["end_time"]):
+                g.attrs.modify("end_time", end)
+        a = f.attrs
+        a.modify("status", "interrupted")
+        a.modify("reason", reason)
+        a.modify("end_time", end)
+        a.modify("recovery", note)
+        f.flush()
+    finally:
+        f.close()
+    fd = os.open(p, os.O_RDONLY | os.O_CLOEXEC)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    lines: list[dict[str, object]] = [
+        {"k": "event", "time_s": math.nan, "utc": now, "av": 0, "step": "recovery",
+         "message": note},
+    ]  # fmt: skip
+    if open_avalanche:
+        lines.append({"k": "end_avalanche", "av": open_avalanche, "end_time": end})
+    lines.append(close_fields("interrupted", reason, end))
+    _append_journal(run_dir / JOURNAL_NAME, *lines)
+    with suppress(FileNotFoundError):
+        (run_dir / RESERVE_NAME).unlink()
+    fsync_dir(run_dir)
+    return Interruption(reason, frames, last_utc, av_index, last_t)
