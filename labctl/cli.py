@@ -420,6 +420,19 @@ def _camera_action(args: argparse.Namespace, loaded: Any, out: TextIO) -> int:
     return 0
 
 
+# -- doctor --------------------------------------------------------------------------------
+
+
+def cmd_doctor(args: argparse.Namespace, out: TextIO) -> int:
+    from pathlib import Path
+
+    from labctl import doctor
+    from labctl.lab import load_lab
+
+    loaded = _lab_for(args) if args.lab is not None or args.sim else load_lab("rig")
+    return doctor.run(loaded, args.protocol, Path(args.out), out)
+
+
 # -- emulate -------------------------------------------------------------------------------
 
 
@@ -586,6 +599,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--lab", metavar="LAB", help="send each stalled run's notice as LAB's [notify] says"
     )
     p.set_defaults(handler=cmd_serve)
+
+    p = sub.add_parser(
+        "doctor", help="pre-flight check of a rig: stage, camera, output folder (exit 0: ready)"
+    )
+    _add_lab(p)
+    p.add_argument(
+        "--protocol",
+        metavar="PROTOCOL",
+        help="check the free space against this protocol (default: the largest shipped one)",
+    )
+    p.add_argument("--out", default="runs", metavar="DIR", help="output folder of the runs (runs)")
+    p.set_defaults(handler=cmd_doctor)
 
     p = sub.add_parser("emulate", help="serve an emulated device (c867) on a pty or TCP port")
     p.add_argument("device", choices=["c867"])

@@ -52,13 +52,13 @@ from labctl.engine import (
     Reporter,
 )
 from labctl.errors import UserError
-from labctl.lab import SHIPPED, LoadedLab, NotifySection
+from labctl.lab import SHIPPED, Lab, LoadedLab, NotifySection
 from labctl.notify import Notice
 from labctl.notify import send as send_notice
 from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
-from labctl.protocol import LoadedProtocol, capture_times_s
+from labctl.protocol import LoadedProtocol, Protocol, capture_times_s
 from labctl.rig import Rig, build_rig
 
 EXIT_SIGINT = 130
@@ -301,15 +301,13 @@ def _run_claimed(
     stage_claim: Claim | None,
 ) -> int:
     """:func:`run_experiment` once this process owns the rig's devices."""
-    from labctl.store import DEFAULT_RESERVE_BYTES, check_disk_space, estimate_run_bytes
+    from labctl.store import DEFAULT_RESERVE_BYTES, check_disk_space
 
     p = req.protocol.protocol
     start = dt.datetime.now(dt.UTC)
     run_id = make_run_id(p.batch.name, start)
     check_output_folder(req.out_dir)
-    n_av = len(p.tilt.angles_deg)
-    n_frames = (p.record.frames + 1) * n_av
-    expected = estimate_run_bytes(n_frames, _frame_bytes(req), p.drum.count, n_avalanches=n_av)
+    expected = run_file_bytes(p, req.lab.lab, through_drivers=req.through_drivers)
     check_disk_space(req.out_dir, expected + DEFAULT_RESERVE_BYTES)
     rig = build_rig(
         p,
@@ -571,10 +569,23 @@ def _write_crash(side_dir: Path, exc: BaseException) -> None:
 
 
 def _frame_bytes(req: RunRequest) -> int:
+    return frame_bytes_for(req.protocol.protocol, req.lab.lab, req.through_drivers)
+
+
+def frame_bytes_for(p: Protocol, lab: Lab, through_drivers: bool = False) -> int:
+    """Expected size of one frame of ``p`` on ``lab``, bytes."""
     from labctl.plan import frame_bytes_estimate
 
-    lab = req.lab.lab
-    simulated = lab.simulated or req.through_drivers
-    return frame_bytes_estimate(
-        req.protocol.protocol.camera.image_quality, simulated, lab.sim.render_scale
-    )
+    simulated = lab.simulated or through_drivers
+    return frame_bytes_estimate(p.camera.image_quality, simulated, lab.sim.render_scale)
+
+
+def run_file_bytes(p: Protocol, lab: Lab, *, through_drivers: bool = False) -> int:
+    """The store's estimate of the run file of ``p`` on ``lab``, bytes (every planned
+    frame, the zero frames included; the disk reserve comes on top)."""
+    from labctl.store import estimate_run_bytes
+
+    n_av = len(p.tilt.angles_deg)
+    n_frames = (p.record.frames + 1) * n_av
+    frame_bytes = frame_bytes_for(p, lab, through_drivers)
+    return estimate_run_bytes(n_frames, frame_bytes, p.drum.count, n_avalanches=n_av)

@@ -48,6 +48,7 @@ the calls it watches are real library calls.
 
 from drivers.nikon._camera import (
     D7100_MODEL,
+    STATUS_WIDGETS,
     CameraEvent,
     CaptureHooks,
     NikonCamera,
@@ -85,6 +86,7 @@ __all__ = [
     "GP_ERRORS",
     "SETTING_FIELDS",
     "SHUTTER_ABS_TOL_S",
+    "STATUS_WIDGETS",
     "CameraEvent",
     "CameraWatchdogError",
     "CameraWorkerDiedError",

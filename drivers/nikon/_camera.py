@@ -43,6 +43,10 @@ D7100_MODEL: Final = "Nikon DSC D7100"
 # --- the parent side ---------------------------------------------------------------------
 
 
+STATUS_WIDGETS = ("batterylevel", "acpower", "availableshots")
+"""The status widgets :meth:`NikonCamera.status` reads by default (spec §2.3)."""
+
+
 class CaptureHooks(Protocol):
     """Calls :class:`NikonCamera` makes in the parent process around the gphoto2 session.
 
@@ -337,6 +341,18 @@ class NikonCamera(Camera):
             self._ensure_session()
             info = self._config_call("get_widget", name=spec.widget, with_value=False)
         return tuple(info["choices"]) if info is not None else ()
+
+    def status(self, names: Sequence[str] = STATUS_WIDGETS) -> dict[str, str | None]:
+        """Read-only status widgets as the body reports them (``None`` where it has none):
+        by default ``batterylevel`` (e.g. ``"50%"``), ``acpower`` and ``availableshots``.
+        Each is one widget read (never the whole tree); connects if needed."""
+        with self._lock:
+            self._ensure_session()
+            out: dict[str, str | None] = {}
+            for name in names:
+                info = self._config_call("get_widget", name=name, with_value=True)
+                out[name] = None if info is None else str(info.get("value"))
+            return out
 
     def capture(self) -> Frame:
         """Take one picture, download it, delete it from the camera, check that it decodes.
