@@ -176,9 +176,9 @@ def _claim_for_check(
 
 def _controller_checks(lab: Lab, lab_source: str) -> list[Check]:
     from drivers.errors import DeviceError
-    from labctl.rig import real_stage
+    from labctl.rig import open_stage
 
-    stage = real_stage(lab, WallClock())
+    stage = open_stage(lab, WallClock())
     where = (
         lab.stage.port if lab.stage.backend == "c867" else f"{lab.stage.host}:{lab.stage.tcp_port}"
     )
@@ -307,7 +307,7 @@ def processes_named(names: tuple[str, ...]) -> list[tuple[int, str]]:
 def _detect(lab: Lab) -> Check:
     from drivers.errors import DeviceError
     from drivers.nikon import detect_cameras
-    from labctl.rig import require_gphoto2
+    from labctl.backends import require_gphoto2
 
     require_gphoto2()
     try:
