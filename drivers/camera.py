@@ -135,6 +135,17 @@ class Frame:
         )
 
 
+@dataclass(frozen=True)
+class CameraEvent:
+    """Something a camera backend had to do that the run record should mention
+    (reconnect, session recycle, restarted worker, changed setting …); ``time_s`` on the
+    camera's clock."""
+
+    time_s: float
+    kind: str
+    message: str
+
+
 class Camera(ABC):
     """A still camera (Nikon D7100 on the microscope, or its simulation)."""
 
@@ -157,6 +168,14 @@ class Camera(ABC):
     @abstractmethod
     def capture(self) -> Frame:
         """Take one picture and return it (download and delete from the camera included)."""
+
+    def pop_events(self) -> list[CameraEvent]:
+        """Events since the last call, oldest first (none unless the backend has any)."""
+        return []
+
+    def counters(self) -> dict[str, int]:
+        """What the backend counted so far (sessions, retries …; none by default)."""
+        return {}
 
     def __enter__(self) -> Self:
         self.connect()

@@ -36,7 +36,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -50,6 +50,7 @@ from labctl.engine import (
     FloatArray,
     Interrupted,
     Reporter,
+    ThetaMeter,
 )
 from labctl.errors import UserError
 from labctl.lab import SHIPPED, Lab, LoadedLab, NotifySection
@@ -60,6 +61,13 @@ from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
 from labctl.protocol import LoadedProtocol, Protocol, capture_times_s
 from labctl.rig import Rig, build_rig
+
+if TYPE_CHECKING:
+    from labctl.protocol import Protocol
+    from labctl.store import RunStatus, RunWriter
+
+MeterFactory = Callable[["Protocol", Rig], ThetaMeter]
+"""Makes the θ meter of a run (:class:`~labctl.estimate_meter.EstimateMeter` by default)."""
 
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
@@ -103,7 +111,11 @@ class StoreRecorder:
     """
 
     def __init__(
-        self, writer: Any, clock_now: Any, publisher: ProgressPublisher, schedule_s: FloatArray
+        self,
+        writer: RunWriter,
+        clock_now: Callable[[], float],
+        publisher: ProgressPublisher,
+        schedule_s: FloatArray,
     ) -> None:
         self.writer = writer
         self._now = clock_now
@@ -278,7 +290,7 @@ def run_experiment(
     reporter: Reporter,
     out: TextIO,
     *,
-    meter_factory: Any = None,
+    meter_factory: MeterFactory | None = None,
     on_end: Callable[[RunEnd], None] | None = None,
 ) -> int:
     """Run ``req``; print the run file's path at the end; return the exit code.
@@ -296,7 +308,7 @@ def _run_claimed(
     req: RunRequest,
     reporter: Reporter,
     out: TextIO,
-    meter_factory: Any,
+    meter_factory: MeterFactory | None,
     on_end: Callable[[RunEnd], None] | None,
     stage_claim: Claim | None,
 ) -> int:
@@ -343,7 +355,7 @@ def _run_on_rig(
     expected_bytes: int,
     reporter: Reporter,
     out: TextIO,
-    meter_factory: Any,
+    meter_factory: MeterFactory | None,
     on_end: Callable[[RunEnd], None] | None = None,
     stage_claim: Claim | None = None,
 ) -> int:
@@ -356,9 +368,10 @@ def _run_on_rig(
     if stage_claim is not None:
         signals.on_first = lambda: _report_when_halted(signals, stage_claim, rig)
     engine: Engine | None = None
-    writer: Any = None
+    writer: RunWriter | None = None
     publisher: ProgressPublisher | None = None
-    status, reason, code = "failed", "", 1
+    status: RunStatus = "failed"
+    reason, code = "", 1
     halted = False
     with signals.installed():
         try:
@@ -392,7 +405,8 @@ def _run_on_rig(
             )
             signals.engine = engine
             outcome = engine.run()
-            status, reason, code = outcome.status, outcome.reason, 0
+            # The engine returns only when every step ran; stops and failures raise.
+            status, reason, code = "completed", outcome.reason, 0
         except Interrupted as exc:
             step = engine.step_name if engine is not None else "connect"
             status = "aborted"
@@ -419,6 +433,8 @@ def _run_on_rig(
                 stage_claim.report_stopped(rig.stage)  # if the reporter could not
             if writer is not None and not writer.closed:
                 with contextlib.suppress(Exception):
+                    _record_camera(writer, rig)
+                with contextlib.suppress(Exception):
                     writer.event(
                         rig.clock.now_s(), "end", _end_message(status, reason, note, engine, rig)
                     )
@@ -443,8 +459,18 @@ def _run_on_rig(
     return code
 
 
+def _record_camera(writer: RunWriter, rig: Rig) -> None:
+    """The camera backend's last events and its counters, into the run file's events."""
+    for e in rig.camera.pop_events():
+        writer.event(rig.clock.now_s(), "camera", f"{e.kind}: {e.message}")
+    counters = rig.camera.counters()
+    if counters:
+        text = ", ".join(f"{k}={v}" for k, v in counters.items())
+        writer.event(rig.clock.now_s(), "camera", f"counters: {text}")
+
+
 def _publisher(
-    req: RunRequest, rig: Rig, writer: Any, run_id: str, start: dt.datetime, plan: Plan
+    req: RunRequest, rig: Rig, writer: RunWriter, run_id: str, start: dt.datetime, plan: Plan
 ) -> ProgressPublisher:
     """The progress file of this run: the plan's steps give the ETA; run times are on the
     rig's clock counted from the wall time the run began."""

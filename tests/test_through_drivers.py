@@ -67,3 +67,8 @@ def test_run_through_the_drivers(tmp_path: Path) -> None:
         # The tilt went over the wire: the stage log shows the move to +15°.
         assert av.stage_position_deg[-1] - av.stage_position_deg[0] == pytest.approx(15.0)
         assert run.provenance["rig"] == "through-drivers"
+        # The gphoto2 backend's own events and counters are in the run's events.
+        messages = [e.message for e in run.events]
+        assert any(m.startswith("camera session_recycled: ") for m in messages), messages
+        (counters,) = [m for m in messages if m.startswith("counters: ")]
+        assert "sessions_opened=" in counters and "frames=" in counters

@@ -49,7 +49,6 @@ the calls it watches are real library calls.
 from drivers.nikon._camera import (
     D7100_MODEL,
     STATUS_WIDGETS,
-    CameraEvent,
     CaptureHooks,
     NikonCamera,
     NikonSection,
@@ -87,7 +86,6 @@ __all__ = [
     "SETTING_FIELDS",
     "SHUTTER_ABS_TOL_S",
     "STATUS_WIDGETS",
-    "CameraEvent",
     "CameraWatchdogError",
     "CameraWorkerDiedError",
     "CaptureHooks",

@@ -3,6 +3,7 @@ policy, statistics and events (what it does for a long acquisition: :mod:`driver
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -12,7 +13,14 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Final, Literal, Protocol
 
-from drivers.camera import Camera, CameraIdentity, CameraSettings, Frame, decode_image
+from drivers.camera import (
+    Camera,
+    CameraEvent,
+    CameraIdentity,
+    CameraSettings,
+    Frame,
+    decode_image,
+)
 from drivers.errors import (
     CameraBusyError,
     CameraConfigError,
@@ -110,7 +118,7 @@ class RetryPolicy:
 
 @dataclass
 class NikonStats:
-    """Counters for what the backend had to do; run files record them."""
+    """Counters for what the backend had to do; run files record them (:meth:`counters`)."""
 
     frames: int = 0
     capture_requests: int = 0
@@ -124,15 +132,6 @@ class NikonStats:
     watchdog_kills: int = 0
     worker_deaths: int = 0
     disconnects: int = 0
-
-
-@dataclass(frozen=True)
-class CameraEvent:
-    """Something the run record should mention (reconnect, recycle, changed setting …)."""
-
-    time_s: float
-    kind: str
-    message: str
 
 
 @dataclass
@@ -403,6 +402,11 @@ class NikonCamera(Camera):
                 pixels=decode_image(data),
                 metadata={"kind": "preview", "backend": "gphoto2"},
             )
+
+    def counters(self) -> dict[str, int]:
+        """:attr:`stats` as a dictionary (what the run file's events record at the end)."""
+        with self._lock:
+            return dataclasses.asdict(self.stats)
 
     def pop_events(self) -> list[CameraEvent]:
         """Events since the last call (reconnects, recycles, changed settings …), oldest first."""

@@ -1,4 +1,5 @@
-"""The camera as the engine uses it: gaps instead of failures, reconnects, retries.
+"""The camera as the engine uses it: gaps instead of failures, reconnects, retries, and the
+backend's own events (reconnects, session recycles …) into the run file's events.
 
 A capture that fails leaves a gap (an event with its cause) and the run goes on; a camera
 that went away is reconnected (and configured again) before the next capture. The run fails
@@ -40,24 +41,36 @@ class CameraPolicy:
 
     def connect(self, settings: CameraSettings) -> None:
         """Open the session and apply ``settings`` (kept for reconnects)."""
-        self.camera.connect()
-        self.settings = settings
-        self.camera.configure(settings)
+        try:
+            self.camera.connect()
+            self.settings = settings
+            self.camera.configure(settings)
+        finally:
+            self.record_camera_events()
 
     def capture(self) -> Frame:
         """One capture; a camera that went away is reconnected (and configured) first."""
-        if self._lost:
-            self.camera.connect()
-            self.camera.configure(self.settings)
-            self._lost = False
-            self._event("camera reconnected and configured")
         try:
-            return self.camera.capture()
-        except CameraDisconnectedError:
-            if not self._lost:
-                self._lost = True
-                self._lost_at_s = self.clock.now_s()
-            raise
+            if self._lost:
+                self.camera.connect()
+                self.camera.configure(self.settings)
+                self._lost = False
+                self._event("camera reconnected and configured")
+            try:
+                return self.camera.capture()
+            except CameraDisconnectedError:
+                if not self._lost:
+                    self._lost = True
+                    self._lost_at_s = self.clock.now_s()
+                raise
+        finally:
+            self.record_camera_events()
+
+    def record_camera_events(self) -> None:
+        """Write what the camera backend reported (reconnects, session recycles, restarted
+        workers …) into the run file's events, one event each."""
+        for e in self.camera.pop_events():
+            self._event(f"camera {e.kind}: {e.message}")
 
     def failed(self, what: str, exc: CameraError, failures: int) -> int:
         """Log a failed capture; return the failures in a row, or raise ``exc`` when the
