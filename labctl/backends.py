@@ -116,6 +116,8 @@ def sample_config(p: Protocol) -> SampleConfig:
         tau_prefactor=p.model.tau_prefactor,
         tau_fast_s=p.model.tau_fast_s,
         n_fast=p.model.n_fast,
+        law=p.model.law,
+        fast_transition_deg=p.model.fast_transition_deg,
         drum_diameter_m=p.drum.diameter_um * 1e-6,
         fill_fraction=p.drum.fill_fraction,
         n_drums=p.drum.count,

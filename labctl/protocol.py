@@ -160,8 +160,12 @@ class Estimation(_Section):
 
 
 class Model(_Section):
-    """Model parameters for the simulated world and the analysis's model curves."""
+    """The simulated world's physics (the analysis does not use it: it fits its own)."""
 
+    law: physics.CreepLaw = Field(
+        default=physics.LAW_DEFAULT,
+        description='creep law: "tan" (the experiment\'s) or its "small_angle" limit',
+    )
     alpha: float = Field(default=physics.ALPHA_DEFAULT, gt=0, le=20, allow_inf_nan=False)
     theta_c_deg: float | None = Field(
         default=None,
@@ -173,6 +177,13 @@ class Model(_Section):
     tau_prefactor: PositiveFloat = physics.TAU_PREFACTOR_DEFAULT
     tau_fast_s: PositiveFloat = physics.TAU_FAST_S_DEFAULT
     n_fast: float = Field(default=physics.N_FAST_DEFAULT, ge=0.5, le=4, allow_inf_nan=False)
+    fast_transition_deg: float = Field(
+        default=physics.FAST_TRANSITION_DEG_DEFAULT,
+        gt=0,
+        le=5,
+        allow_inf_nan=False,
+        description="width above θ_c over which the creep rate hands over to the flow law, deg",
+    )
     scatter_fraction: float = Field(default=0.03, ge=0, le=0.3, allow_inf_nan=False)
 
 
@@ -454,6 +465,8 @@ def pile_model(p: Protocol) -> physics.PileModel:
         tau_prefactor=p.model.tau_prefactor,
         tau_fast_s=p.model.tau_fast_s,
         n_fast=p.model.n_fast,
+        law=p.model.law,
+        fast_transition_rad=math.radians(p.model.fast_transition_deg),
     )
 
 

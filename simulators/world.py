@@ -62,6 +62,9 @@ from numpy.typing import NDArray
 from labctl.clock import Clock
 from labctl.physics import (
     ALPHA_DEFAULT,
+    CREEP_LAWS,
+    FAST_TRANSITION_DEG_DEFAULT,
+    LAW_DEFAULT,
     N_FAST_DEFAULT,
     RANDOM_CLOSE_PACKING,
     RICHARDSON_ZAKI_N,
@@ -69,8 +72,8 @@ from labctl.physics import (
     TAU_PREFACTOR_DEFAULT,
     THETA_C_WATER_DEG,
     WATER_VISCOSITY_PA_S,
+    CreepLaw,
     PileModel,
-    creep_theta_rad,
     gravitational_length_m,
     hindered_settling_speed_m_s,
     peclet_number,
@@ -107,7 +110,10 @@ class SampleConfig:
     * ``stir_speed_deg_s`` / ``stir_swept_deg`` — a move reaching this speed, or sweeping
       this angle in one segment, resuspends the beads;
     * ``packing_fraction`` of the settled pile and the Richardson–Zaki exponent ``n_rz``;
-    * ``flowing_layer_beads`` — thickness of the creeping surface layer, in bead diameters.
+    * ``flowing_layer_beads`` — thickness of the creeping surface layer, in bead diameters;
+    * ``law`` — the creep law (``"tan"``, the experiment's, or its ``"small_angle"`` limit);
+      ``tau_fast_s``, ``n_fast``, ``fast_transition_deg`` — the Pe-independent flow law
+      above θ_c and its hand-over width (see :mod:`labctl.physics`).
     """
 
     diameter_m: float = 2.68e-6
@@ -120,6 +126,8 @@ class SampleConfig:
     tau_prefactor: float = TAU_PREFACTOR_DEFAULT
     tau_fast_s: float = TAU_FAST_S_DEFAULT
     n_fast: float = N_FAST_DEFAULT
+    law: CreepLaw = LAW_DEFAULT
+    fast_transition_deg: float = FAST_TRANSITION_DEG_DEFAULT
     drum_diameter_m: float = 100e-6
     fill_fraction: float = 0.45
     n_drums: int = 12
@@ -147,6 +155,7 @@ class SampleConfig:
             "tau_prefactor": self.tau_prefactor,
             "tau_fast_s": self.tau_fast_s,
             "n_fast": self.n_fast,
+            "fast_transition_deg": self.fast_transition_deg,
             "drum_diameter_m": self.drum_diameter_m,
             "drum_pitch_m": self.drum_pitch_m,
             "stir_speed_deg_s": self.stir_speed_deg_s,
@@ -183,6 +192,8 @@ class SampleConfig:
             )
         if self.drum_pitch_m <= self.drum_diameter_m:
             raise ValueError("SampleConfig.drum_pitch_m must exceed drum_diameter_m")
+        if self.law not in CREEP_LAWS:
+            raise ValueError(f"SampleConfig.law must be one of {CREEP_LAWS}, got {self.law!r}")
         if self.initial_phase not in ("pile", "suspension"):
             raise ValueError(
                 "SampleConfig.initial_phase must be 'pile' or 'suspension', "
@@ -341,6 +352,8 @@ class World:
                 tau_prefactor=config.tau_prefactor,
                 tau_fast_s=config.tau_fast_s,
                 n_fast=config.n_fast,
+                law=config.law,
+                fast_transition_rad=math.radians(config.fast_transition_deg),
             )
             for i in range(n)
         )
@@ -542,9 +555,7 @@ class World:
                     if creep_s >= 0.0:
                         # Past the fast phase: the exact creep solution from θ_c.
                         start = math.copysign(model.theta_c_rad, th)
-                        new = float(
-                            creep_theta_rad(creep_s, start, model.a, model.theta_c_rad, model.tau_s)
-                        )
+                        new = float(model.creep_rad(creep_s, start))
                     else:
                         new = model.evolve_rad(th, dt)
                 else:

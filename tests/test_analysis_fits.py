@@ -1,4 +1,4 @@
-"""Curve fits on synthetic curves with known parameters and noise."""
+"""Curve fits and the experiment's α procedure on curves with known parameters."""
 
 from __future__ import annotations
 
@@ -7,15 +7,19 @@ import math
 import numpy as np
 import pytest
 
-from labctl.analysis.fits import (
-    BatchSlope,
-    creep_slope,
-    fit_alpha,
-    fit_tau,
-    time_to_flat_s,
-    two_regime_fit,
+from labctl.analysis.alpha import (
+    AlphaEstimate,
+    alpha_from_slope,
+    batch_alpha,
+    creep_window,
+    joint_alpha,
+    model_slope_deg_per_decade,
+    peclet_sigma_log,
+    robust_summary,
+    tau_from_flat,
 )
-from labctl.physics import PileModel, creep_theta_rad
+from labctl.analysis.fits import time_to_flat_s, two_regime_fit
+from labctl.physics import PileModel
 
 T = np.geomspace(0.2, 172800, 400)
 
@@ -37,22 +41,6 @@ def test_two_regime_fit_finds_a_known_break() -> None:
     assert 0 < f.theta_c_sigma_deg < 0.2
 
 
-def test_creep_slope_of_a_large_pe_curve_is_the_asymptote() -> None:
-    m = PileModel(alpha=2.64, peclet=400.0, theta_c_rad=math.radians(8.0), tau_s=14.0)
-    rng = np.random.default_rng(5)
-    th = np.degrees(m.curve_rad(T, math.radians(15.0))) + 0.02 * rng.standard_normal(T.size)
-    s = creep_slope(T, th)
-    assert s.slope_deg_per_decade == pytest.approx(m.log_slope_deg_per_decade(), rel=0.05)
-    assert s.sigma_deg_per_decade < 0.01
-
-
-def test_negative_tilts_mirror() -> None:
-    m = PileModel(alpha=2.64, peclet=55.0, theta_c_rad=math.radians(8.0), tau_s=62.0)
-    th = np.degrees(m.curve_rad(T, math.radians(15.0)))
-    pos, neg = creep_slope(T, th), creep_slope(T, -th)
-    assert neg.slope_deg_per_decade == pytest.approx(-pos.slope_deg_per_decade, rel=1e-9)
-
-
 def test_time_to_flat() -> None:
     t = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
     assert time_to_flat_s(t, [5.0, 2.0, 0.05, 0.3, 0.01], 0.2) == 5.0
@@ -60,39 +48,59 @@ def test_time_to_flat() -> None:
     assert time_to_flat_s(t, [5.0, 2.0, 1.0, 0.5, 0.4], 0.2) is None
 
 
-def test_tau_is_recovered_where_the_pile_flattens() -> None:
-    a = 2.64 * 6.0
-    t = np.geomspace(1, 5000, 200)
-    th = np.degrees(creep_theta_rad(t - 1.0, math.radians(8.0), a, math.radians(8.0), 320.0))
-    tau = fit_tau(t, th, 2.64, 6.0, 8.0, 1.0)
-    assert tau == pytest.approx(320.0, rel=1e-3)
-    # A large-Pe curve does not flatten in the record: τ is not measurable from it.
-    th_slow = np.degrees(creep_theta_rad(t, math.radians(8.0), 2.64 * 400, math.radians(8.0), 14))
-    assert fit_tau(t, th_slow, 2.64, 400.0, 8.0, 1.0) is None
-
-
-def test_alpha_is_recovered_across_batches() -> None:
-    rng = np.random.default_rng(11)
-    batches = []
-    for pe, tau in ((397.4, 14.1), (54.7, 62.3), (32.9, 91.2), (19.1, 137.2), (6.12, 322.0)):
-        slopes = []
-        for _ in range(6):
-            m = PileModel(
-                alpha=2.64 * (1 + 0.03 * rng.standard_normal()),
-                peclet=pe,
-                theta_c_rad=math.radians(8.0 * (1 + 0.03 * rng.standard_normal())),
-                tau_s=tau,
-            )
-            th = np.degrees(m.curve_rad(T, math.radians(15.0))) + 0.03 * rng.standard_normal(T.size)
-            slopes.append(creep_slope(T, th).slope_deg_per_decade)
-        s = np.asarray(slopes)
-        batches.append(
-            BatchSlope(pe, s.mean(), s.std(ddof=1) / math.sqrt(s.size), 15.0, 8.0, tau, T)
+@pytest.mark.parametrize("pe", [6.12, 19.1, 54.7, 397.4])
+def test_model_slope_does_not_depend_on_tau_and_recovers_alpha(pe: float) -> None:
+    # Exact creep curves from θ_c with two very different τ: the same α comes back.
+    for tau in (10.0, 300.0):
+        m = PileModel(alpha=2.64, peclet=pe, theta_c_rad=math.radians(8.0), tau_s=tau)
+        t_c = 2.0
+        t = t_c + np.geomspace(1e-2, 1e6, 400) * tau
+        th = np.degrees(m.creep_rad(t - t_c, m.theta_c_rad))
+        w = creep_window(t, th, t_c, 8.0)
+        assert not isinstance(w, str)
+        alpha = alpha_from_slope(
+            w.onset_slope_deg_per_decade, pe, 8.0, w.theta_from_deg, w.theta_to_deg
         )
-    fit = fit_alpha(batches)
-    assert fit is not None
-    lo, hi = fit.ci95
-    assert lo is not None and hi is not None
-    assert lo < 2.64 < hi
-    assert fit.value == pytest.approx(2.64, rel=0.03)
-    assert fit_alpha(batches[:1]) is None
+        assert alpha == pytest.approx(2.64, rel=5e-3)
+    a = model_slope_deg_per_decade(2.64, pe, 8.0, 7.0, 5.0)
+    b = model_slope_deg_per_decade(2.0, pe, 8.0, 7.0, 5.0)
+    assert a < 0 and b < 0 and abs(b) > abs(a)  # steeper at smaller α
+    assert model_slope_deg_per_decade(2.64, pe, 8.0, -7.0, -5.0) == pytest.approx(-a)
+
+
+def test_tau_from_the_time_to_flat() -> None:
+    m = PileModel(alpha=2.64, peclet=6.12, theta_c_rad=math.radians(8.0), tau_s=320.0)
+    t_flat = float(m.creep_time_s(np.radians([0.1]), m.theta_c_rad)[0])
+    assert tau_from_flat(30.0 + t_flat, 30.0, m.a, 8.0, 0.1) == pytest.approx(320.0, rel=1e-9)
+    assert tau_from_flat(10.0, 30.0, m.a, 8.0, 0.1) is None
+    assert tau_from_flat(100.0, 30.0, m.a, 8.0, 9.0) is None
+
+
+def test_robust_summary_leaves_out_the_outlier() -> None:
+    values = [8.1, 7.9, 8.0, 8.2, 7.8, 37.0, None, float("nan")]
+    s = robust_summary(values)
+    assert s.outliers == (5,) and s.n == 5
+    assert s.mean == pytest.approx(8.0)
+    assert s.ci95[0] < 8.0 < s.ci95[1]
+    assert robust_summary([]).n == 0
+
+
+def test_alpha_intervals_include_the_peclet_uncertainty() -> None:
+    # 4.40 ± 0.24 µm: Pe 318–492, i.e. σ(ln Pe) = 4·0.24/4.40.
+    sigma_pe = peclet_sigma_log(4.40, 0.24)
+    assert sigma_pe == pytest.approx(0.218, abs=1e-3)
+    tight = batch_alpha([2.64] * 6 + [2.65] * 6, sigma_pe)
+    assert tight is not None
+    lo, hi = tight.ci95
+    assert math.log(hi / lo) == pytest.approx(2 * 1.96 * sigma_pe, rel=0.02)
+    no_pe = batch_alpha([2.64] * 6 + [2.65] * 6, 0.0)
+    assert no_pe is not None and no_pe.ci95[1] - no_pe.ci95[0] < 0.02
+    # Jointly: two batches of equal weight narrow the interval by √2.
+    one = AlphaEstimate(2.6, (2.0, 3.3), 0.01, 0.1, 12)
+    two = AlphaEstimate(2.7, (2.1, 3.4), 0.01, 0.1, 12)
+    joint = joint_alpha([("a", one), ("b", two)], [("c", "low Pe")])
+    assert joint is not None and joint.used == ("a", "b")
+    assert joint.excluded == (("c", "low Pe"),)
+    width = math.log(joint.ci95[1] / joint.ci95[0])
+    assert width == pytest.approx(2 * 1.96 * math.hypot(0.01, 0.1) / math.sqrt(2), rel=0.01)
+    assert joint_alpha([("a", one)]) is None

@@ -148,8 +148,9 @@ def test_schema_describes_the_sections() -> None:
 def test_derived_numbers() -> None:
     d = proto.derived(proto.load_protocol(ROOT / "protocols/silica-4.40um.toml").protocol)
     assert round(d["peclet"]) == 397
+    # The tan law's slope near θ_c = 8°: −ln 10 cos²θ_c / (αPe) per decade.
     assert d["creep_slope_deg_per_decade"] == pytest.approx(
-        -math.degrees(math.log(10) / (2.64 * d["peclet"]))
+        -math.degrees(math.log(10) / (2.64 * d["peclet"])) * math.cos(math.radians(8.0)) ** 2
     )
     assert d["gravitational_length_um"] == pytest.approx(4.40 / d["peclet"])
 

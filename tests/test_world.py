@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from labctl.clock import VirtualClock
-from labctl.physics import GRAVITY_M_S2, creep_theta_rad, peclet_number
+from labctl.physics import (
+    CREEP_LAWS,
+    GRAVITY_M_S2,
+    CreepLaw,
+    creep_theta_rad,
+    creep_theta_tan_rad,
+    peclet_number,
+)
 from simulators.kinematics import AxisKinematics
 from simulators.world import (
     SampleConfig,
@@ -48,13 +55,18 @@ def test_segment_area_and_inverse() -> None:
     assert np.allclose(height_for_area_below(segment_area_below(z, r), r), z, atol=1e-15)
 
 
-def test_creep_follows_the_exact_solution_over_48_hours() -> None:
-    world, _, clock = make_world(initial_theta_deg=6.0)
+@pytest.mark.parametrize("law", CREEP_LAWS)
+def test_creep_follows_the_exact_solution_over_48_hours(law: CreepLaw) -> None:
+    world, _, clock = make_world(initial_theta_deg=6.0, law=law)
     times = np.geomspace(1.0, 48 * HOUR_S, 25)
     got = np.array([world.true_theta_deg(t) for t in times])
     for i, m in enumerate(world.models):
-        want = np.degrees(creep_theta_rad(times, math.radians(6.0), m.a, m.theta_c_rad, m.tau_s))
-        assert np.allclose(got[:, i], want, rtol=0, atol=1e-12)
+        assert m.law == law
+        if law == "small_angle":
+            want_rad = creep_theta_rad(times, math.radians(6.0), m.a, m.theta_c_rad, m.tau_s)
+        else:
+            want_rad = creep_theta_tan_rad(times, math.radians(6.0), m.a, m.theta_c_rad, m.tau_s)
+        assert np.allclose(got[:, i], np.degrees(want_rad), rtol=0, atol=1e-12)
     # … and that is the creep ODE, integrated numerically for one drum.
     m = world.models[0]
     sol = solve_ivp(
@@ -92,6 +104,18 @@ def test_fast_avalanche_above_theta_c_then_creep() -> None:
     # Above θ_c during the fast phase, at θ_c (to 1e-6 rad) when it ends.
     assert np.all(got[times < t_fast] > math.degrees(m.theta_c_rad))
     assert math.radians(world.true_theta_deg(t_fast)[3]) == pytest.approx(m.theta_c_rad, abs=1e-6)
+
+
+def test_the_fast_phase_is_the_same_for_every_bead_size() -> None:
+    # Same seed, so drum i has the same α and θ_c scatter in both samples.
+    curves = []
+    for d_m in (1.55e-6, 4.40e-6):
+        world, axis, clock = make_world(seed=3, diameter_m=d_m, diameter_sd_m=0.05e-6)
+        t0 = move_and_wait(axis, clock, 45.0, 720.0)
+        clock.advance_s(20.0)
+        curves.append(np.array([world.true_theta_deg(t0 + t) for t in (1.0, 5.0, 15.0)]))
+    assert np.max(np.abs(curves[0] - curves[1])) < 0.01
+    assert np.all(curves[0][-1] > 9.0)
 
 
 def test_negative_piles_relax_towards_horizontal() -> None:

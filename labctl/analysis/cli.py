@@ -16,10 +16,10 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from labctl.analysis.alpha import AlphaEstimate, RobustSummary
 from labctl.analysis.runs import (
     Analysis,
     AvalancheResult,
-    Dispersion,
     DrumResult,
     RunAnalysisError,
     RunResult,
@@ -39,8 +39,25 @@ def _num(v: float | None) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def _dispersion(d: Dispersion) -> dict[str, Any]:
-    return {"mean": _num(d.mean), "sd": _num(d.sd), "n": d.n}
+def _summary(s: RobustSummary) -> dict[str, Any]:
+    return {
+        "mean": _num(s.mean),
+        "sd": _num(s.sd),
+        "ci95": [_num(s.ci95[0]), _num(s.ci95[1])],
+        "n": s.n,
+    }
+
+
+def _alpha(e: AlphaEstimate | None) -> dict[str, Any] | None:
+    if e is None:
+        return None
+    return {
+        "value": _num(e.value),
+        "ci95": [_num(e.ci95[0]), _num(e.ci95[1])],
+        "sigma_log_drums": _num(e.sigma_log_stat),
+        "sigma_log_peclet": _num(e.sigma_log_peclet),
+        "n_drums": e.n,
+    }
 
 
 def _drum_json(d: DrumResult) -> dict[str, Any]:
@@ -48,17 +65,24 @@ def _drum_json(d: DrumResult) -> dict[str, Any]:
     return {
         "drum": d.drum,
         "n_ok": d.n_ok,
+        "accepted": d.accepted,
+        "flags": list(d.flags),
         "theta_c_deg": _num(o.theta_c_deg) if o else None,
         "theta_c_sigma_deg": _num(o.theta_c_sigma_deg) if o else None,
         "t_c_s": _num(o.t_c_s) if o else None,
         "fast_regime_seen": o.fast_regime_seen if o else None,
-        "shared_laws": o.shared_laws if o else None,
         "creep_a": _num(o.a) if o else None,
+        "tau_s": _num(o.tau_tan_s) if o else None,
+        "rms_deg": _num(o.rms_deg) if o else None,
         "hinge_theta_deg": _num(abs(h.theta_c_deg)) if h else None,
         "hinge_t_s": _num(h.t_break_s) if h else None,
         "slope_deg_per_decade": _num(s.slope_deg_per_decade) if s else None,
         "slope_sigma_deg_per_decade": _num(s.sigma_deg_per_decade) if s else None,
+        "onset_slope_deg_per_decade": _num(s.onset_slope_deg_per_decade) if s else None,
         "creep_window_s": [_num(s.t_from_s), _num(s.t_to_s)] if s else None,
+        "creep_window_deg": [_num(s.theta_from_deg), _num(s.theta_to_deg)] if s else None,
+        "alpha": _num(d.alpha),
+        "alpha_creep": _num(d.alpha_creep),
         "flat_threshold_deg": _num(d.flat_threshold_deg),
         "time_to_flat_s": _num(d.time_to_flat_s),
         "tau_flat_s": _num(d.tau_flat_s),
@@ -88,22 +112,20 @@ def _avalanche_json(run: RunResult, av: AvalancheResult) -> dict[str, Any]:
     return {
         "index": av.index,
         "theta_start_deg": av.theta_start_deg,
-        "theta_c_deg": _num(av.theta_c.mean),
-        "theta_c_sd_deg": _num(av.theta_c.sd),
-        "theta_c_n": av.theta_c.n,
+        "theta_c_deg": _summary(av.theta_c),
         "theta_c_lower_bound": av.theta_c_lower_bound,
-        "theta_c_systematic_deg": _num(av.onsets.theta_c_systematic_deg),
         "hinge_theta_deg": _num(av.hinge_theta.mean),
-        "slope_deg_per_decade": _num(av.slope.mean),
-        "slope_sd_deg_per_decade": _num(av.slope.sd),
-        "slope_n": av.slope.n,
+        "slope_deg_per_decade": _summary(av.slope),
         "model_slope_deg_per_decade": _num(av.model_slope_deg_per_decade),
-        "asymptotic_slope_deg_per_decade": _num(av.asymptotic_slope_deg_per_decade),
-        "time_to_flat_s": _dispersion(av.time_to_flat),
-        "tau_flat_s": _dispersion(av.tau_flat),
-        "tau_creep_s": _num(av.onsets.tau_s),
-        "tau_fast_s": _num(av.onsets.tau_fast_s),
+        "alpha": _alpha(av.alpha),
+        "alpha_creep": _alpha(av.alpha_creep),
+        "alpha_problem": av.alpha_problem,
+        "fast_phase_s": _summary(av.fast_phase_s),
+        "tau_s": _summary(av.tau),
+        "time_to_flat_s": _summary(av.time_to_flat),
+        "tau_flat_s": _summary(av.tau_flat),
         "tau_scaling_s": _num(run.tau_scaling_s),
+        "drums_left_out": [d.drum for d in av.drums if not d.accepted],
         "heatmap": _heatmap_json(av),
         "heatmap_problem": av.heatmap_problem,
         "drums": [_drum_json(d) for d in av.drums],
@@ -121,16 +143,18 @@ def analysis_json(analysis: Analysis) -> dict[str, Any]:
             "ci95": [_num(fit.ci95[0]), _num(fit.ci95[1])],
             "chi2": _num(fit.chi2),
             "n_batches": fit.n_batches,
+            "used": list(fit.used),
+            "excluded": [{"avalanche": k, "reason": why} for k, why in fit.excluded],
         }
     )
     return {
         "alpha": alpha,
-        "alpha_model": _num(analysis.alpha_model),
         "runs": [
             {
                 "file": r.path,
                 "batch": r.batch,
                 "peclet": r.peclet,
+                "peclet_range": list(r.peclet_range),
                 "tau_scaling_s": r.tau_scaling_s,
                 "simulated": r.simulated,
                 "status": r.status,
@@ -141,11 +165,17 @@ def analysis_json(analysis: Analysis) -> dict[str, Any]:
     }
 
 
-def _pm(d: Dispersion, spec: str) -> str:
-    if d.n == 0:
+def _pm(s: RobustSummary, spec: str) -> str:
+    if s.n == 0:
         return "-"
-    sd = f" ± {d.sd:{spec}}" if math.isfinite(d.sd) else ""
-    return f"{d.mean:{spec}}{sd}"
+    half = 0.5 * (s.ci95[1] - s.ci95[0])
+    return f"{s.mean:{spec}} ± {half:{spec}}" if math.isfinite(half) else f"{s.mean:{spec}}"
+
+
+def _interval(e: AlphaEstimate | None) -> str:
+    if e is None:
+        return "-"
+    return f"{e.value:.3f} [{e.ci95[0]:.2f}, {e.ci95[1]:.2f}]"
 
 
 def _opt(v: float | None, spec: str) -> str:
@@ -153,11 +183,11 @@ def _opt(v: float | None, spec: str) -> str:
 
 
 def format_table(analysis: Analysis) -> str:
-    """The terminal table: one row per avalanche, then α and the heat maps."""
+    """The terminal table: one row per avalanche, then α and the notes."""
     head = (
-        f"{'batch':<20} {'Pe':>6} {'θ_start':>7} {'θ_c (deg)':>15} {'line':>5} "
-        f"{'slope (deg/decade)':>18} {'model':>7} {'flat (s)':>12} "
-        f"{'τ flat/creep/scaling (s)':>26}"
+        f"{'batch':<20} {'Pe':>5} {'θ_start':>7} {'θ_c (deg)':>14} {'slope (°/dec)':>16} "
+        f"{'α (paper)':>19} {'α (creep fit)':>19} {'τ (s)':>11} {'τ flat (s)':>11} "
+        f"{'fast (s)':>8} {'drums':>5}"
     )
     lines = [head, "-" * len(head)]
     notes: list[str] = []
@@ -165,20 +195,20 @@ def format_table(analysis: Analysis) -> str:
         for av in r.avalanches:
             name = r.batch if len(r.avalanches) == 1 else f"{r.batch} #{av.index}"
             theta_c = ("≥" if av.theta_c_lower_bound else "") + _pm(av.theta_c, ".2f")
-            flat = f"{av.time_to_flat.mean:.3g} ({av.time_to_flat.n})" if av.time_to_flat.n else "-"
-            tau = (
-                f"{_opt(av.tau_flat.mean, '.3g')}/{_opt(av.onsets.tau_s, '.3g')}"
-                f"/{r.tau_scaling_s:.3g}"
-            )
             lines.append(
-                f"{name:<20} {r.peclet:>6.3g} {av.theta_start_deg:>7.3g} {theta_c:>15} "
-                f"{_opt(av.hinge_theta.mean, '.2f'):>5} {_pm(av.slope, '.3f'):>18} "
-                f"{_opt(av.model_slope_deg_per_decade, '.3f'):>7} {flat:>12} {tau:>26}"
+                f"{name:<20} {r.peclet:>5.3g} {av.theta_start_deg:>7.3g} {theta_c:>14} "
+                f"{_pm(av.slope, '.3f'):>16} {_interval(av.alpha):>19} "
+                f"{_interval(av.alpha_creep):>19} {_pm(av.tau, '.3g'):>11} "
+                f"{_pm(av.tau_flat, '.3g'):>11} {_opt(av.fast_phase_s.mean, '.3g'):>8} "
+                f"{len(av.accepted):>2}/{len(av.drums):<2}"
             )
             if av.theta_c_lower_bound:
                 notes.append(f"{name}: no fast regime seen: the creep starts at once (θ_c ≥ value)")
-            problems = [f"drum {d.drum}: {d.problem}" for d in av.drums if d.problem]
-            notes.extend(f"{name}: {p}" for p in problems)
+            for d in av.drums:
+                if d.flags:
+                    notes.append(f"{name}: drum {d.drum} left out: {'; '.join(d.flags)}")
+                elif d.problem:
+                    notes.append(f"{name}: drum {d.drum}: {d.problem}")
             hm = av.heatmap
             if hm is not None:
                 band = f"{hm.band_beads:.1f} beads" if math.isfinite(hm.band_beads) else "none"
@@ -195,16 +225,17 @@ def format_table(analysis: Analysis) -> str:
     lines.append("")
     fit = analysis.alpha
     if fit is None:
-        lines.append("α: not determined (needs slopes of at least two batches of different Pe)")
+        lines.append("α: not determined (needs at least two batches that can give it)")
     else:
         lo, hi = fit.ci95
         lines.append(
-            f"α = {fit.value:.4g}, 95 % interval {_opt(lo, '.4g')} – {_opt(hi, '.4g')} "
-            f"({fit.n_batches} avalanches, χ² = {fit.chi2:.3g})"
+            f"α = {fit.value:.4g}, 95 % interval {lo:.4g} – {hi:.4g} ({fit.n_batches} "
+            f"avalanches, χ² = {fit.chi2:.3g}; Pe uncertainty from diameter_sd_um included)"
         )
+        lines.extend(f"left out of α: {k}: {why}" for k, why in fit.excluded)
     lines.append(
-        "θ_c: mean ± sd over drums of the angle where the fast law gives way to the creep "
-        "law; line: the straight-line break in θ vs log t"
+        "θ_c, slope, τ: mean ± 95 % half-interval over the accepted drums; α (paper): the "
+        "creep law from θ_c matched to the measured slope; α (creep fit): a/Pe"
     )
     lines.extend(notes)
     return "\n".join(lines)

@@ -11,6 +11,12 @@ describes |θ(t)| of one drum by
   at θ_c, so that R is continuous there (θ(t) is then smooth, as any first-order relaxation
   with a continuous law is): θ(t) = θ_c + r_c τ_f (e^{(t_c − t)/τ_f} − 1), free τ_f.
 
+The fit works in u = tan θ. The experiment's law dθ/dt = −(1/τ)e^{−a tanθ_c}sinh(a tanθ)
+reads du/dt = −(1 + u²)(1/τ)e^{−au_c}sinh(au) in u: the small-angle law above, in u, with a
+clock 1 + u² faster (1.02 at 8°, nearly constant over a creep). So the branches above are
+fitted to tan θ (θ_c, θ standing for u_c, u), a is that of the tan law exactly, τ comes out
+divided by about 1 + u_c² (:attr:`OnsetFit.tau_tan_s` undoes it), and θ_c = atan u_c.
+
 The five parameters (θ_c, t_c, τ_f, a, τ) are fitted by least squares. The creep branch has
 the creep law's shape, not a straight line in log t: right after θ_c the creep is still fast
 (rate 1/(2τ)) and only later settles into its logarithmic regime, which is why a straight-
@@ -51,29 +57,33 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from labctl.analysis.fits import two_regime_fit
+
 FloatArray = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
 
-CHI2_99_2DOF = 9.210340371976184
-"""Δχ² exceeded by chance with probability 1 % for two extra parameters."""
+CHI2_99_3DOF = 11.344866730144373
+"""Δχ² exceeded by chance with probability 1 % for three extra parameters."""
 
-COARSE_ITERATIONS = 15
+COARSE_ITERATIONS = 8
 """Levenberg–Marquardt iterations per point of the coarse onset grid; the best quarter of
 the grid then gets up to 40 more, the best point is refined with t_c free, and the fine
 grid is started from that refined fit."""
 
 TAIL_FRACTION = 0.02
-GRID_POINTS = 64
-FINE_POINTS = 9
+FAST_SPAN_DEG = 4.0
+"""Frames more than this above the straight-line break (a first guess of θ_c) are left
+out: the fast branch's simple flow law describes the end of the fast phase, not a pile
+flowing down from 45°."""
+GRID_POINTS = 20
+FINE_POINTS = 5
 MAX_ONSET_S = 1000.0
 
-_N_PARAMS = 5
-# Internal parameters: θ_c (deg), t_c (s), ln τ_f, ln a, ln τ; their bounds.
-_LOWER = np.array([0.01, 0.0, math.log(1e-2), math.log(0.1), math.log(1e-3)])
-_UPPER = np.array([89.0, 1e7, math.log(1e4), math.log(1e5), math.log(1e8)])
-_ONSET_FIXED = np.array([0, 2, 3, 4], dtype=np.intp)
+_N_PARAMS = 6
+# Internal parameters: θ_c (deg), t_c (s), ln τ_f, ln a, ln τ, ln r_f; their bounds.
+_LOWER = np.array([0.01, 0.0, math.log(1e-2), math.log(0.1), math.log(1e-3), math.log(1e-9)])
+_UPPER = np.array([89.0, 1e7, math.log(1e4), math.log(1e5), math.log(1e8), math.log(10.0)])
 _ALL_FREE = np.arange(_N_PARAMS, dtype=np.intp)
-_CREEP_ONLY = np.array([0, 3, 4], dtype=np.intp)
 
 
 @dataclass(frozen=True)
@@ -101,15 +111,41 @@ class OnsetFit:
     serial_correlation: float
     shared_laws: bool
     sign: float
+    fast_rate_rad_s: float = math.nan
 
     def curve_deg(self, t_s: ArrayLike) -> FloatArray:
         """The fitted θ(t), degrees (signed like the data), at times ``t_s`` (s, ≥ 0)."""
         tau_f = self.tau_fast_s if self.fast_regime_seen else 1.0
         p = np.array(
-            [self.theta_c_deg, self.t_c_s, math.log(tau_f), math.log(self.a), math.log(self.tau_s)]
+            [
+                float(tan_deg(self.theta_c_deg)),
+                self.t_c_s,
+                math.log(tau_f),
+                math.log(self.a),
+                math.log(self.tau_s),
+                math.log(self.fast_rate_rad_s) if self.fast_regime_seen else 0.0,
+            ]
         )
         t = np.asarray(t_s, dtype=np.float64)
-        return np.asarray(self.sign * model_deg(t.reshape(-1), p[None, :])[0].reshape(t.shape))
+        curve = atan_deg(model_deg(t.reshape(-1), p[None, :])[0])
+        return np.asarray(self.sign * curve.reshape(t.shape))
+
+    @property
+    def tau_tan_s(self) -> float:
+        """τ of the tan law, s: the fit's τ (that of the small-angle law in u = tan θ, whose
+        clock runs 1 + u² times slower) times 1 + tan²θ_c; exact in the logarithmic regime
+        near θ_c, and at most tan²θ_c (2 % at 8°) off where the pile flattens."""
+        return self.tau_s * (1.0 + math.tan(math.radians(self.theta_c_deg)) ** 2)
+
+
+def tan_deg(theta_deg: ArrayLike) -> FloatArray:
+    """u = tan θ expressed in "degrees" (degrees(tan(radians(θ)))), elementwise."""
+    return np.asarray(np.degrees(np.tan(np.radians(theta_deg))), dtype=np.float64)
+
+
+def atan_deg(u_deg: ArrayLike) -> FloatArray:
+    """The inverse of :func:`tan_deg`: θ in degrees from u = tan θ in "degrees"."""
+    return np.asarray(np.degrees(np.arctan(np.radians(u_deg))), dtype=np.float64)
 
 
 def creep_from_onset_deg(
@@ -117,18 +153,52 @@ def creep_from_onset_deg(
 ) -> FloatArray:
     """Exact creep-law solution from θ_c at Δt = 0, degrees, broadcast over parameter sets.
 
-    tanh(aθ/2) = tanh(aθ_c/2)·e^{−kΔt}, k = (a/τ)e^{−aθ_c}, in the same log-space form as
-    :func:`labctl.physics.creep_theta_rad` (finite for aθ_c in the thousands); ``dt_s`` ≥ 0.
+    tanh(aθ/2) = tanh(aθ_c/2)·e^{−kΔt}, k = (a/τ)e^{−aθ_c}, through ε = 1 − tanh(aθ/2);
+    where aθ_c ≥ 600 in the log-space form of :func:`labctl.physics.creep_theta_rad`
+    (finite for aθ_c in the thousands); ``dt_s`` ≥ 0.
     """
     theta_c = np.radians(theta_c_deg)
     x = a * theta_c
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        log_kt = np.log(a / tau_s) - x + np.log(dt_s)
-        kt = np.exp(np.minimum(log_kt, 700.0))
-        log_first = np.where(log_kt < -30.0, log_kt + np.log1p(-0.5 * kt), np.log(-np.expm1(-kt)))
-        log_second = -kt - x + math.log(2.0) - np.log1p(np.exp(-x))
-        log_eps = np.logaddexp(log_first, log_second)
-        theta = (np.log(2.0 - np.exp(log_eps)) - log_eps) / a
+    if np.all(x < 600.0):
+        # ε = 1 − y = −expm1(−kt) + e^{−kt}·2e^{−x}/(1 + e^{−x}), θ = ln((2 − ε)/ε)/a: with
+        # e^{−x} > 1e-261 nothing underflows, and it is the cheaper form.
+        ex = np.exp(-x)
+        kt = (a / tau_s * ex) * dt_s
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            eps = -np.expm1(-kt) + np.exp(-kt) * (2.0 * ex / (1.0 + ex))
+            theta = np.log((2.0 - eps) / eps) / a
+        return np.asarray(np.degrees(np.clip(theta, 0.0, theta_c)), dtype=np.float64)
+    shape = np.broadcast_shapes(dt_s.shape, x.shape)
+    theta = np.empty(shape)
+    direct = np.broadcast_to(x < 600.0, shape)
+    if np.any(direct):
+        # ε = 1 − y = −expm1(−kt) + e^{−kt}·2e^{−x}/(1 + e^{−x}), θ = ln((2 − ε)/ε)/a: with
+        # e^{−x} > 1e-261 nothing underflows, and it is the cheaper form.
+        rows = np.broadcast_to(x, shape)[direct]
+        a_r = np.broadcast_to(a, shape)[direct]
+        kt = a_r / np.broadcast_to(tau_s, shape)[direct] * np.exp(-rows)
+        kt = kt * np.broadcast_to(dt_s, shape)[direct]
+        ex = np.exp(-rows)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            eps = -np.expm1(-kt) + np.exp(-kt) * (2.0 * ex / (1.0 + ex))
+            theta[direct] = np.log((2.0 - eps) / eps) / a_r
+    if not np.all(direct):
+        far = ~direct
+        xf = np.broadcast_to(x, shape)[far]
+        af = np.broadcast_to(a, shape)[far]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            log_kt = (
+                np.log(af / np.broadcast_to(tau_s, shape)[far])
+                - xf
+                + np.log(np.broadcast_to(dt_s, shape)[far])
+            )
+            kt = np.exp(np.minimum(log_kt, 700.0))
+            log_first = np.where(
+                log_kt < -30.0, log_kt + np.log1p(-0.5 * kt), np.log(-np.expm1(-kt))
+            )
+            log_second = -kt - xf + math.log(2.0) - np.log1p(np.exp(-xf))
+            log_eps = np.logaddexp(log_first, log_second)
+            theta[far] = (np.log(2.0 - np.exp(log_eps)) - log_eps) / af
     return np.asarray(np.degrees(np.clip(theta, 0.0, theta_c)), dtype=np.float64)
 
 
@@ -152,17 +222,16 @@ def _model_and_jacobian(
     """
     theta_c_deg, t_c = params[:, 0:1], params[:, 1:2]
     tau_f, a, tau = np.exp(params[:, 2:3]), np.exp(params[:, 3:4]), np.exp(params[:, 4:5])
+    rate_f = np.exp(params[:, 5:6])
     theta_c = np.radians(theta_c_deg)
     x = a * theta_c
     dt = t_s[None, :] - t_c
     in_creep = dt >= 0.0
     dt_creep = np.maximum(dt, 0.0)
     theta = np.radians(creep_from_onset_deg(dt_creep, theta_c_deg, a, tau))
-    e2x = np.exp(-2.0 * x)
-    rate_c = -np.expm1(-2.0 * x) / (2.0 * tau)  # rad/s at θ_c
     with np.errstate(over="ignore", invalid="ignore"):
         growth = np.exp(np.minimum(-dt / tau_f, 50.0))  # e^{(t_c − t)/τ_f} on the fast side
-        fast = theta_c + rate_c * tau_f * (growth - 1.0)
+        fast = theta_c + rate_f * tau_f * (growth - 1.0)
     model = np.degrees(np.where(in_creep, theta, fast))
     if free is None:
         return model, None
@@ -176,14 +245,17 @@ def _model_and_jacobian(
             np.zeros_like(q),  # ln τ_f
             theta_c * ratio - qdt * (1.0 - x) - theta,  # ln a
             qdt,  # ln τ
+            np.zeros_like(q),  # ln r_f
         )
         span = tau_f * (growth - 1.0)
+        zero = np.zeros_like(span)
         fast_d = (
-            1.0 + span * a * e2x / tau,
-            rate_c * growth,
-            rate_c * (span + growth * dt),
-            span * x * e2x / tau,
-            -rate_c * span,
+            np.ones_like(span),
+            rate_f * growth,
+            rate_f * (span + growth * dt),
+            zero,
+            zero,
+            rate_f * span,
         )
     jac = np.empty((params.shape[0], free.size, t_s.size))
     for k, i in enumerate(free):
@@ -290,7 +362,7 @@ class _Laws:
 
     def at_onset(self) -> IndexArray:
         """Free parameters at a fixed onset time."""
-        free = [0, 3]
+        free = [0, 3, 5]
         if self.tau_fast_s is None:
             free.append(2)
         if self.tau_s is None:
@@ -301,7 +373,7 @@ class _Laws:
         return np.array(sorted([1, *self.at_onset().tolist()]), dtype=np.intp)
 
     def creep_only(self) -> IndexArray:
-        return np.array([i for i in self.at_onset().tolist() if i != 2], dtype=np.intp)
+        return np.array([i for i in self.at_onset().tolist() if i not in (2, 5)], dtype=np.intp)
 
     def apply(self, params: FloatArray) -> FloatArray:
         out = params.copy()
@@ -313,7 +385,7 @@ class _Laws:
 
 
 def _first_guesses(t: FloatArray, y: FloatArray, onsets: FloatArray, a0: float) -> FloatArray:
-    """Start values for each onset time from the data around it, rows of 5 parameters."""
+    """Start values for each onset time from the data around it, rows of 6 parameters."""
     out = np.empty((onsets.size, _N_PARAMS))
     step = max(3, t.size // 40)
     for row, t_c in enumerate(onsets):
@@ -322,12 +394,15 @@ def _first_guesses(t: FloatArray, y: FloatArray, onsets: FloatArray, a0: float) 
         k = min(k, t.size - 2)
         j = min(k + step, t.size - 1)
         rate_rad_s = max(math.radians(float(y[k] - y[j])) / max(float(t[j] - t[k]), 1e-3), 1e-7)
+        i = max(k - step, 0)
+        before = math.radians(float(y[i] - y[k])) / max(float(t[k] - t[i]), 1e-3)
         out[row] = [
             theta_c,
             t_c,
             math.log(max(t_c / 2.0, 0.5)),
             math.log(a0),
             math.log(1.0 / (2.0 * rate_rad_s)),
+            math.log(min(max(before, 1e-7), 1.0)),
         ]
     return out
 
@@ -409,6 +484,15 @@ def _prepare(
         t, y = t[: below[0]], y[: below[0]]
     if t.size < 8:
         raise ValueError(f"need at least 8 points before the pile nears flat, got {t.size}")
+    # The fast branch describes the end of the fast phase only: drop the early frames of a
+    # tilt far above θ_c, more than FAST_SPAN_DEG above the straight-line break.
+    try:
+        cut = abs(two_regime_fit(t, y).theta_c_deg) + FAST_SPAN_DEG
+    except ValueError:
+        cut = math.inf
+    first = int(np.argmax(y <= cut))
+    if y[first] <= cut and t.size - first >= 8:
+        t, y = t[first:], y[first:]
     return t, y, sign
 
 
@@ -433,13 +517,14 @@ def _fit_curve(
     fine_points: int,
     max_onset_s: float,
 ) -> _CurveFit:
-    t, y, sign = _prepare(t_s, theta_deg, tail_fraction)
+    t, y_theta, sign = _prepare(t_s, theta_deg, tail_fraction)
+    y = tan_deg(y_theta)  # the fit works in u = tan θ (see the module docstring)
     a0 = _slope_guess_a(t, y)
     t_hi = max(min(max_onset_s, float(t[-1]) / 10.0), float(t[min(4, t.size - 1)]))
     coarse = np.concatenate(([0.0], np.geomspace(float(t[0]), t_hi, grid_points - 1)))
     if rho_given is None:
         # The ordinary pass only measures ρ: a coarser grid is enough.
-        sparse = coarse[:: max(1, grid_points // 24)]
+        sparse = coarse[::2]
         ordinary = _profile(_Problem(t, y, 0.0), laws, sparse, 0, a0)
         rho = _lag1_correlation(y - model_deg(t, ordinary.best[None, :])[0])
     else:
@@ -452,7 +537,7 @@ def _fit_curve(
     s2 = max(sse_best / max(n - laws.with_onset().size, 1), 1e-30)
     n_fast = int(np.sum(t < best[1]))
     creep_only_sse = float(prof.sse[0])  # the grid starts with t_c = 0
-    seen = n_fast >= 2 and (creep_only_sse - sse_best) / s2 > CHI2_99_2DOF
+    seen = n_fast >= 2 and (creep_only_sse - sse_best) / s2 > CHI2_99_3DOF
     if seen:
         half_width = max(
             _half_width(prof, best, sse_best + s2),
@@ -466,10 +551,11 @@ def _fit_curve(
         best, sse_best = refit[0], float(sse_refit[0])
         sigma = problem.theta_c_sigma(best, s2, laws.creep_only())
         n_fast, tau_fast = 0, math.nan
-    plain = y - model_deg(t, best[None, :])[0]
+    plain = y_theta - atan_deg(model_deg(t, best[None, :])[0])
+    theta_c = float(atan_deg(best[0]))
     fit = OnsetFit(
-        theta_c_deg=float(best[0]),
-        theta_c_sigma_deg=sigma,
+        theta_c_deg=theta_c,
+        theta_c_sigma_deg=sigma * math.cos(math.radians(theta_c)) ** 2,
         t_c_s=float(best[1]),
         fast_regime_seen=seen,
         tau_fast_s=tau_fast,
@@ -481,6 +567,7 @@ def _fit_curve(
         serial_correlation=rho,
         shared_laws=laws.tau_fast_s is not None or laws.tau_s is not None,
         sign=sign,
+        fast_rate_rad_s=math.exp(float(best[5])) if seen else math.nan,
     )
     return _CurveFit(fit, s2, sse_best / (s2 if s2_given is None else s2_given))
 
@@ -501,7 +588,7 @@ def creep_onset_fit(
 
     ``t_s`` seconds since the tilt ended, ``theta_deg`` degrees (NaN for unusable frames).
     ``tau_fast_s`` and ``tau_s`` (s), when given, hold the flow and creep time scales at
-    those values (see :func:`avalanche_onsets`); ``serial_correlation``, when given, is
+    those values; ``serial_correlation``, when given, is
     the ρ of the AR(1) errors (else measured by a first, ordinary least-squares pass).
     The curve is used up to the first point below ``tail_fraction`` of its early |θ|.
     The onset time is profiled over 0 and ``grid_points`` − 1 log-spaced values from the
@@ -519,122 +606,3 @@ def creep_onset_fit(
         fine_points,
         max_onset_s,
     ).fit
-
-
-@dataclass(frozen=True)
-class AvalancheOnsets:
-    """θ_c of every drum of one avalanche (see :func:`avalanche_onsets`).
-
-    ``fits`` one per drum (``None`` where a drum could not be fitted); ``tau_fast_s`` and
-    ``tau_s`` the shared flow and creep times (s), ``None`` when not shared;
-    ``theta_c_systematic_deg`` half the spread of the drums' mean θ_c over the shared τ
-    values the data allow (Δχ² ≤ 1 of the joint fit), degrees; ``tau_profile`` the joint
-    fit's (τ s, χ², mean θ_c deg) per τ tried.
-    """
-
-    fits: tuple[OnsetFit | None, ...]
-    tau_fast_s: float | None
-    tau_s: float | None
-    theta_c_systematic_deg: float
-    tau_profile: tuple[tuple[float, float, float], ...]
-
-
-def avalanche_onsets(
-    t_s: ArrayLike, theta_deg: ArrayLike, min_drums: int = 3, tau_points: int = 8
-) -> AvalancheOnsets:
-    """θ_c of every drum of one avalanche, with the time scales shared between drums.
-
-    ``theta_deg`` (n, drums) degrees, NaN where a frame is not usable; ``t_s`` (n,) s.
-    Each drum is first fitted on its own (:func:`creep_onset_fit`). The flow time τ_f and
-    the creep time τ depend on the beads, the fluid and the drum size, which all drums of a
-    sample share, while α and θ_c may differ between drums. So when at least ``min_drums``
-    drums show a fast regime, τ_f is held at the median of their fits and τ is fitted
-    jointly: the drums are refitted for ``tau_points`` values of τ spanning their own fits,
-    the summed χ² (each drum's whitened SSE over its own residual variance) picks τ, and
-    the drums are fitted a last time at that τ. This removes most of the near-degeneracy of
-    a single curve, where a late onset with a slow creep mimics an early onset with a fast
-    creep; where it remains (the joint χ² has more than one minimum), the spread of the
-    mean θ_c over the allowed τ is ``theta_c_systematic_deg``.
-    """
-    t = np.asarray(t_s, dtype=np.float64)
-    th = np.asarray(theta_deg, dtype=np.float64)
-    if th.ndim != 2 or th.shape[0] != t.size:
-        raise ValueError("theta_deg must be (n_frames, n_drums) with one row per time")
-    free = _Laws()
-    first: list[_CurveFit | None] = []
-    for d in range(th.shape[1]):
-        try:
-            first.append(
-                _fit_curve(
-                    t,
-                    th[:, d],
-                    free,
-                    None,
-                    None,
-                    TAIL_FRACTION,
-                    GRID_POINTS,
-                    FINE_POINTS,
-                    MAX_ONSET_S,
-                )
-            )
-        except ValueError:
-            first.append(None)
-    plain = tuple(c.fit if c is not None else None for c in first)
-    own = {d: c for d, c in enumerate(first) if c is not None and c.fit.fast_regime_seen}
-    if len(own) < min_drums:
-        return AvalancheOnsets(plain, None, None, 0.0, ())
-    tau_fast = float(np.exp(np.median([math.log(c.fit.tau_fast_s) for c in own.values()])))
-
-    def joint(tau: float, grid_points: int, fine_points: int) -> tuple[float, list[OnsetFit]]:
-        chi2, fits = 0.0, []
-        for d, c in own.items():
-            shared = _fit_curve(
-                t,
-                th[:, d],
-                _Laws(tau_fast, tau),
-                c.fit.serial_correlation,
-                c.s2,
-                TAIL_FRACTION,
-                grid_points,
-                fine_points,
-                MAX_ONSET_S,
-            )
-            chi2 += shared.chi2
-            fits.append(shared.fit)
-        return chi2, fits
-
-    taus = np.array([c.fit.tau_s for c in own.values()])
-    lo = float(taus.min()) / 1.5
-    hi = min(float(taus.max()) * 1.5, lo * 100.0)
-    profile: list[tuple[float, float, float]] = []
-    for tau in np.geomspace(lo, hi, tau_points):
-        chi2, fits = joint(float(tau), 20, 0)
-        profile.append((float(tau), chi2, float(np.mean([f.theta_c_deg for f in fits]))))
-    log_tau = np.log([p[0] for p in profile])
-    chi2s = np.array([p[1] for p in profile])
-    k = int(np.argmin(chi2s))
-    log_best = float(log_tau[k])
-    if 0 < k < len(profile) - 1:
-        # Vertex of the parabola through the three points around the minimum.
-        x, y = log_tau[k - 1 : k + 2], chi2s[k - 1 : k + 2]
-        curv = (y[2] - y[1]) / (x[2] - x[1]) - (y[1] - y[0]) / (x[1] - x[0])
-        if curv > 0:
-            num = (x[1] - x[0]) ** 2 * (y[1] - y[2]) - (x[1] - x[2]) ** 2 * (y[1] - y[0])
-            den = (x[1] - x[0]) * (y[1] - y[2]) - (x[1] - x[2]) * (y[1] - y[0])
-            log_best = float(x[1] - 0.5 * num / den) if den != 0 else log_best
-    tau_best = math.exp(log_best)
-    chi2_best, final = joint(tau_best, GRID_POINTS, FINE_POINTS)
-    if chi2_best > chi2s[k]:
-        tau_best = float(profile[k][0])
-        chi2_best, final = joint(tau_best, GRID_POINTS, FINE_POINTS)
-    theta_best = float(np.mean([f.theta_c_deg for f in final]))
-    profile.append((tau_best, chi2_best, theta_best))
-    profile.sort()
-    level = min(chi2_best, float(chi2s.min())) + 1.0
-    allowed = [p[2] for p in profile if p[1] <= level] + [theta_best]
-    systematic = 0.5 * (max(allowed) - min(allowed))
-    out: list[OnsetFit | None] = list(plain)
-    for d, f in zip(own, final, strict=True):
-        if f.fast_regime_seen:
-            out[d] = f
-    return AvalancheOnsets(tuple(out), tau_fast, tau_best, systematic, tuple(profile))
