@@ -1,21 +1,21 @@
 """The analysis on simulated 48 h runs of the six shipped batches, against the world's truth.
 
 Makes one simulated run per batch (``labctl run``, a different seed per batch: six
-samples), analyses them with :mod:`labctl.analysis` exactly as ``labctl analyze`` does,
-and prints per batch: Pe, θ_c (mean ± sd over drums) beside the simulated world's mean
-θ_c of the same drums, the straight-line hinge break, the creep slope beside the model's
-slope at the fitted α (same extraction procedure) and the asymptote −ln 10/(αPe), τ from
-flattening and from the onset fit beside the scaling, and the heat-map levels; then α
-fitted on the five water batches and on all six, beside the world's α (the harmonic mean
-over the drums, which is what the slopes measure). The truth is read only here, to check.
+samples), with the protocol's ``[model]`` or one of the VARIANTS below (``--set
+model.KEY=VALUE`` on every run), analyses them with :mod:`labctl.analysis` exactly as
+``labctl analyze`` does (timing each run), and prints per batch the recovered θ_c, α (the
+experiment's procedure and the creep fit's a/Pe), τ (creep fit and time to flat) and the
+fast phase's duration beside the simulated world's values (the drums' mean θ_c and α, τ of
+the law, the fast phase from θ_start of the mean drum); then the joint α of the water
+batches beside the world's. The truth is read only here, to check.
 
-    python benchmarks/analysis.py [--out DIR] [--reuse] [--figures DIR]
+    python benchmarks/analysis.py [--variant NAME ...] [--out DIR] [--reuse] [--figures DIR]
 
-``--out`` keeps the run files (default: a temporary folder, deleted afterwards);
-``--reuse`` analyses the runs already in ``--out`` instead of making them; ``--figures``
-writes the example figures (docs/analysis-*.png are made with ``--figures docs``; the heat
-map there is the 2.68 µm batch's). A 48 h run takes about half a minute; the runs are made
-one after the other.
+``--variant`` (repeatable; default: ``default``) picks the world's ``[model]``; ``--out``
+keeps the run files (default: a temporary folder, deleted afterwards); ``--reuse``
+analyses runs already in ``--out``; ``--figures`` writes the figures of ``labctl analyze
+--figures`` (docs/analysis-*.png are made with ``--figures docs``). A 48 h run takes about
+half a minute to make.
 """
 
 from __future__ import annotations
@@ -30,14 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labctl.analysis.figures import (
-    heatmap_figure,
-    regimes_figure,
-    save_png,
-    slopes_figure,
-    theta_figure,
-)
-from labctl.analysis.runs import Analysis, RunResult, analyze_run, combine
+from labctl.analysis.figures import write_figures
+from labctl.analysis.runs import RunResult, analyze_run, combine
 from labctl.backends import sample_config
 from labctl.cli import main
 from labctl.clock import VirtualClock
@@ -56,60 +50,117 @@ BATCHES = {
 }
 """Batch → seed of its simulated sample."""
 WATER = [b for b in BATCHES if not b.endswith("nacl")]
-HEATMAP_BATCH = "silica-2.68um"
+VARIANTS: dict[str, list[str]] = {
+    "default": [],
+    "small_angle": ['model.law="small_angle"', "model.alpha=2.2"],
+    "tau0.3": ["model.tau_prefactor=0.3", "model.tau_fast_s=3.0", "model.alpha=3.0"],
+    "tau3": ["model.tau_prefactor=3.0", "model.tau_fast_s=20.0", "model.theta_c_deg=10.0"],
+}
+"""The world's [model] per variant (--set overrides; the NaCl batch keeps its θ_c 15°
+except where a variant sets θ_c)."""
 
 
-def make_runs(out: Path, reuse: bool) -> dict[str, Path]:
+def make_runs(out: Path, variant: str, reuse: bool) -> dict[str, Path]:
     paths: dict[str, Path] = {}
     for batch, seed in BATCHES.items():
-        folder = out / batch
+        folder = out / variant / batch
         found = sorted(folder.glob("*.h5")) if folder.is_dir() else []
         if reuse and found:
             paths[batch] = found[-1]
             continue
         t0 = time.perf_counter()
         protocol = str(ROOT / "protocols" / f"{batch}.toml")
-        code = main(["run", protocol, "--out", str(folder), "--seed", str(seed)], io.StringIO())
+        sets = [x for kv in VARIANTS[variant] for x in ("--set", kv)]
+        argv = ["run", protocol, "--out", str(folder), "--seed", str(seed), *sets]
+        code = main(argv, io.StringIO())
         if code != 0:
             raise SystemExit(f"labctl run {protocol} failed with exit code {code}")
         paths[batch] = sorted(folder.glob("*.h5"))[-1]
-        print(f"  made {batch} (seed {seed}) in {time.perf_counter() - t0:.0f} s")
+        print(f"  made {variant}/{batch} (seed {seed}) in {time.perf_counter() - t0:.0f} s")
     return paths
 
 
-def world_truth(path: Path, run: RunResult) -> tuple[float, float, float]:
-    """(mean θ_c deg, harmonic mean α, mean α) of the simulated drums."""
+def world_truth(path: Path, run: RunResult) -> dict[str, float]:
+    """The simulated world's drums: mean θ_c, mean α, τ, fast phase from θ_start."""
     with open_run(path) as rf:
         seed = rf.seed
     clock = VirtualClock()
     world = World(sample_config(run.protocol), AxisKinematics(clock), clock, seed or 0)
-    return (
-        float(np.degrees(world.theta_c_rad).mean()),
-        float(1.0 / np.mean(1.0 / world.alpha)),
-        float(world.alpha.mean()),
-    )
+    start = math.radians(run.avalanches[0].theta_start_deg)
+    return {
+        "theta_c": float(np.degrees(world.theta_c_rad).mean()),
+        "alpha": float(world.alpha.mean()),
+        "tau": float(world.models[0].tau_s),
+        "fast": float(np.mean([m.fast_phase_duration_s(start) for m in world.models])),
+    }
 
 
 def fmt(v: float | None, spec: str) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:{spec}}"
 
 
-def alpha_line(name: str, analysis: Analysis, alphas: list[float]) -> str:
-    fit = analysis.alpha
-    world = 1.0 / np.mean(1.0 / np.asarray(alphas))
-    if fit is None:
-        return f"{name}: α not determined (world {world:.4f})"
-    lo, hi = fit.ci95
-    inside = lo is not None and hi is not None and lo <= world <= hi
-    return (
-        f"{name}: α = {fit.value:.4f}, 95 % {fmt(lo, '.4f')} – {fmt(hi, '.4f')}, χ² {fit.chi2:.2f}"
-        f" | world α (harmonic mean of the drums) {world:.4f}, nominal 2.64 "
-        f"({100 * (fit.value / 2.64 - 1):+.2f} %; world inside the interval: {inside})"
+def interval(lo: float, hi: float, spec: str) -> str:
+    return f"[{fmt(lo, spec)}, {fmt(hi, spec)}]"
+
+
+def bench_variant(out: Path, variant: str, reuse: bool, figures: Path | None) -> None:
+    print(f"\n== variant {variant}: {' '.join(VARIANTS[variant]) or 'the protocols as shipped'}")
+    paths = make_runs(out, variant, reuse)
+    runs: dict[str, RunResult] = {}
+    seconds: dict[str, float] = {}
+    for b, p in paths.items():
+        t0 = time.perf_counter()
+        runs[b] = analyze_run(str(p))
+        seconds[b] = time.perf_counter() - t0
+    water = combine([runs[b] for b in WATER])
+    truth = {b: world_truth(paths[b], runs[b]) for b in runs}
+    head = (
+        f"{'batch':<19} {'Pe':>5} {'θ_c':>6} {'[95 %]':>15} {'world':>6} {'α paper':>7} "
+        f"{'[95 %]':>14} {'α creep':>7} {'world':>6} {'τ fit':>6} {'τ flat':>6} {'world':>6} "
+        f"{'fast':>5} {'world':>5} {'drums':>5} {'s':>4}"
     )
+    print(head)
+    print("-" * len(head))
+    for b, run in runs.items():
+        av = run.avalanches[0]
+        w = truth[b]
+        a, ac = av.alpha, av.alpha_creep
+        bound = "≥" if av.theta_c_lower_bound else ""
+        print(
+            f"{b:<19} {run.peclet:>5.0f} {bound + fmt(av.theta_c.mean, '.2f'):>6} "
+            f"{interval(*av.theta_c.ci95, '.2f'):>15} {w['theta_c']:>6.2f} "
+            f"{fmt(a.value if a else None, '.3f'):>7} "
+            f"{interval(*(a.ci95 if a else (math.nan, math.nan)), '.2f'):>14} "
+            f"{fmt(ac.value if ac else None, '.3f'):>7} {w['alpha']:>6.3f} "
+            f"{fmt(av.tau.mean, '.0f'):>6} {fmt(av.tau_flat.mean, '.0f'):>6} {w['tau']:>6.0f} "
+            f"{fmt(av.fast_phase_s.mean, '.1f'):>5} {w['fast']:>5.1f} "
+            f"{len(av.accepted):>2}/{len(av.drums):<2} {seconds[b]:>4.1f}"
+        )
+        if av.alpha_problem:
+            print(f"{'':<19}   left out of the joint α: {av.alpha_problem}")
+    fit = water.alpha
+    world_alpha = float(np.mean([truth[b]["alpha"] for b in WATER]))
+    if fit is None:
+        print(f"joint α (water): not determined; world {world_alpha:.3f}")
+    else:
+        lo, hi = fit.ci95
+        print(
+            f"joint α of the water batches: {fit.value:.3f} [{lo:.3f}, {hi:.3f}] from "
+            f"{', '.join(fit.used)}; world {world_alpha:.3f} "
+            f"({100 * (fit.value / world_alpha - 1):+.1f} %, inside: {lo <= world_alpha <= hi})"
+        )
+    print(
+        f"analysis time per run: {np.mean(list(seconds.values())):.2f} s mean, "
+        f"{max(seconds.values()):.2f} s max (400 frames × 12 drums, heat map included)"
+    )
+    if figures is not None:
+        written = write_figures(combine(list(runs.values())), figures)
+        print(f"figures: {', '.join(str(p) for p in written)}")
 
 
 def main_bench() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variant", action="append", choices=sorted(VARIANTS))
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--reuse", action="store_true")
     parser.add_argument("--figures", type=Path, default=None)
@@ -117,65 +168,8 @@ def main_bench() -> None:
     out = args.out or Path(tempfile.mkdtemp(prefix="labctl-analysis-"))
     try:
         print(f"runs in {out}")
-        paths = make_runs(out, args.reuse)
-        t0 = time.perf_counter()
-        runs = {b: analyze_run(str(p)) for b, p in paths.items()}
-        water = combine([runs[b] for b in WATER])
-        every = combine(list(runs.values()))
-        print(f"analysis of {len(runs)} runs: {time.perf_counter() - t0:.0f} s\n")
-        truth = {b: world_truth(paths[b], runs[b]) for b in runs}
-        head = (
-            f"{'batch':<19} {'Pe':>6} {'θ_c (deg)':>13} {'world':>6} {'line':>5} "
-            f"{'slope':>15} {'model':>7} {'asym.':>7} {'τ flat':>10} {'τ creep':>7} "
-            f"{'τ scal.':>7} {'top/deep/fluid (DN)':>20} {'band':>5}"
-        )
-        print(head)
-        print("-" * len(head))
-        by_batch = {r.batch: r for r in every.runs}
-        for batch, run in by_batch.items():
-            av = run.avalanches[0]
-            hm = av.heatmap
-            levels = f"{hm.top_dn:.1f}/{hm.deep_dn:.1f}/{hm.fluid_dn:.1f}" if hm else "-"
-            band = fmt(hm.band_beads, ".1f") if hm else "-"
-            bound = "≥" if av.theta_c_lower_bound else ""
-            tau_flat = (
-                f"{av.tau_flat.mean:.0f}±{fmt(av.tau_flat.sd, '.0f')} ({av.tau_flat.n})"
-                if av.tau_flat.n
-                else "-"
-            )
-            print(
-                f"{batch:<19} {run.peclet:>6.1f} "
-                f"{bound + f'{av.theta_c.mean:.2f}±{av.theta_c.sd:.2f}':>13} "
-                f"{truth[batch][0]:>6.2f} {av.hinge_theta.mean:>5.2f} "
-                f"{f'{av.slope.mean:.3f}±{av.slope.sd:.3f}':>15} "
-                f"{fmt(av.model_slope_deg_per_decade, '.3f'):>7} "
-                f"{fmt(av.asymptotic_slope_deg_per_decade, '.3f'):>7} {tau_flat:>10} "
-                f"{fmt(av.onsets.tau_s, '.0f'):>7} {run.tau_scaling_s:>7.0f} {levels:>20} "
-                f"{band:>5}"
-            )
-        print()
-        print(alpha_line("five water batches", water, [truth[b][1] for b in WATER]))
-        print(alpha_line("all six batches   ", every, [truth[b][1] for b in runs]))
-        print(
-            "θ_c: mean ± sd over drums where the fast law gives way to the creep law (≥: no "
-            "fast regime seen, the creep starts at once); world: the simulated drums' mean; "
-            "line: the straight-line hinge break; slopes in deg/decade (model and asymptote "
-            "at the six-batch α); τ in s."
-        )
-        if args.figures is not None:
-            args.figures.mkdir(parents=True, exist_ok=True)
-            written = []
-            for name, fig in (
-                ("analysis-theta.png", theta_figure(every)),
-                ("analysis-regimes.png", regimes_figure(every)),
-                ("analysis-slopes.png", slopes_figure(every)),
-            ):
-                save_png(fig, args.figures / name)
-                written.append(name)
-            run = by_batch[HEATMAP_BATCH]
-            save_png(heatmap_figure(run, run.avalanches[0]), args.figures / "analysis-heatmap.png")
-            written.append("analysis-heatmap.png")
-            print(f"figures in {args.figures}: {', '.join(written)}")
+        for k, variant in enumerate(args.variant or ["default"]):
+            bench_variant(out, variant, args.reuse, args.figures if k == 0 else None)
     finally:
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)

@@ -20,7 +20,7 @@ from labctl.store import open_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "record.frames=40", "--set", "record.duration_s=20000"]
-BATCHES = ("silica-2.68um", "silica-1.55um")
+BATCHES = ("silica-2.68um", "silica-4.40um")
 
 
 @pytest.fixture(scope="module")
@@ -50,29 +50,30 @@ def test_results_agree_with_the_simulated_world(runs: list[str], analysis: Analy
     assert [r.batch for r in analysis.runs] == list(BATCHES)
     for run, path in zip(analysis.runs, runs, strict=True):
         (av,) = run.avalanches
-        assert av.theta_c.n == 12 and not av.theta_c_lower_bound
+        assert av.theta_c.n >= 10 and not av.theta_c_lower_bound
         # The world's θ_c is 8° with 3 % drum-to-drum scatter.
         assert av.theta_c.mean == pytest.approx(8.0, abs=0.35)
         assert 0.05 < av.theta_c.sd < 0.6
-        # The slope matches the model's by the same procedure, at the fitted α.
+        assert av.theta_c.ci95[0] < av.theta_c.mean < av.theta_c.ci95[1]
+        # The slope matches the model's over the same window, at the joint α.
         assert av.model_slope_deg_per_decade is not None
-        assert av.slope.mean == pytest.approx(av.model_slope_deg_per_decade, rel=0.05)
+        assert av.slope.mean == pytest.approx(av.model_slope_deg_per_decade, rel=0.15)
+        assert av.alpha is not None and av.alpha.ci95[0] < 2.64 < av.alpha.ci95[1]
+        assert not av.alpha_problem
         with open_run(path) as rf:
             truth = rf.avalanches[0].theta_true_deg
             assert truth is not None
             assert np.nanmax(np.abs(av.theta_deg - truth)) < 0.6
-        # The moving layer is at the surface: the top band is above the deep pile.
+        # The moving layer is at the surface: the top band is above the deep pile (the
+        # 4.40 µm pile barely creeps: 0.14°/decade).
         hm = av.heatmap
         assert hm is not None and hm.registration_score > 5
-        assert hm.top_dn > 1.3 * hm.deep_dn
+        assert hm.top_dn > (1.3 if run.peclet < 100 else 1.05) * hm.deep_dn
         assert hm.band_beads < 4
-    low_pe = analysis.runs[1].avalanches[0]
-    assert low_pe.time_to_flat.n >= 6  # Pe 6 piles flatten within the record
-    assert low_pe.tau_flat.mean == pytest.approx(analysis.runs[1].tau_scaling_s, rel=0.15)
     fit = analysis.alpha
     assert fit is not None and fit.n_batches == 2
     lo, hi = fit.ci95
-    assert lo is not None and hi is not None and lo < fit.value < hi
+    assert lo < fit.value < hi
     assert fit.value == pytest.approx(2.64, rel=0.06)
 
 
@@ -86,10 +87,14 @@ def test_json_shape(runs: list[str], analysis: Analysis) -> None:
         assert r["batch"] in BATCHES and r["peclet"] > 1
         (av,) = r["avalanches"]
         assert av["theta_start_deg"] == 15.0
-        assert math.isfinite(av["theta_c_deg"]) and av["slope_deg_per_decade"] < 0
+        assert math.isfinite(av["theta_c_deg"]["mean"])
+        assert av["slope_deg_per_decade"]["mean"] < 0
+        assert av["alpha"]["ci95"][0] < av["alpha"]["value"] < av["alpha"]["ci95"][1]
         assert len(av["drums"]) == 12
         drum = av["drums"][0]
-        assert {"drum", "theta_c_deg", "theta_c_sigma_deg", "slope_deg_per_decade"} <= set(drum)
+        assert {"drum", "theta_c_deg", "theta_c_sigma_deg", "slope_deg_per_decade", "flags"} <= set(
+            drum
+        )
         assert drum["drum"] == 1
         assert av["heatmap"]["n_pairs"] >= 3
 

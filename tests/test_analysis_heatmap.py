@@ -129,7 +129,8 @@ def test_a_still_pile_has_no_band() -> None:
 def test_an_avalanche_with_too_few_frames_gives_reasons_not_errors() -> None:
     av, _ = synthetic_avalanche(np.array([10.0]))
     proto = load_protocol(ROOT / "protocols" / "silica-2.68um.toml").protocol
-    result = analyze_avalanche(av, proto)
+    result = analyze_avalanche(av, proto, 54.7)
     assert result.theta_c.n == 0 and result.slope.n == 0 and result.heatmap is None
     assert "at least two frames" in result.heatmap_problem
-    assert all(d.onset is None and "too few usable frames" in d.problem for d in result.drums)
+    assert all(d.onset is None and "at least 8" in d.problem for d in result.drums)
+    assert all(not d.accepted and "no fit" in d.flags[0] for d in result.drums)

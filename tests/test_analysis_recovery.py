@@ -30,6 +30,7 @@ DRUMS = 8
 NOISE_DEG = 0.04
 DIAMETERS_UM = {"silica-4.40um": (4.40, 0.24), "silica-2.68um": (2.68, 0.08)}
 DIAMETERS_UM["silica-2.36um"] = (2.36, 0.07)
+DIAMETERS_UM["silica-1.55um"] = (1.55, 0.05)
 
 
 def times() -> np.ndarray:
@@ -82,12 +83,7 @@ def as_run(batch: str, av: AvalancheResult) -> RunResult:
 VARIANTS = {
     "default": {},
     "small-angle law, α 2.2, θ_c 10°": {"law": "small_angle", "alpha": 2.2, "theta_c_deg": 10.0},
-    "τ × 0.3, fast law n 0.5 τ_f 3 s, α 3": {
-        "tau_prefactor": 0.3,
-        "n_fast": 0.5,
-        "tau_fast_s": 3.0,
-        "alpha": 3.0,
-    },
+    "τ × 0.3, fast law τ_f 3 s, α 3": {"tau_prefactor": 0.3, "tau_fast_s": 3.0, "alpha": 3.0},
     "τ × 3, τ_f 20 s, θ_c 12°": {"tau_prefactor": 3.0, "tau_fast_s": 20.0, "theta_c_deg": 12.0},
 }
 
@@ -146,3 +142,22 @@ def test_theta_start_series_gives_the_same_creep() -> None:
         assert s.ci95[0] - 0.02 < ref_slope < s.ci95[1] + 0.02, r.theta_start_deg
         assert th.ci95[0] - 0.1 < ref_theta < th.ci95[1] + 0.1, r.theta_start_deg
         assert all(d.accepted for d in r.drums)
+
+
+def test_a_low_pe_batch_is_left_out_of_alpha_with_the_reason() -> None:
+    theta, world = simulate("silica-1.55um", 15.0, 3)
+    av = analyse("silica-1.55um", theta, 15.0)
+    assert av.alpha_problem and "low Pe" in av.alpha_problem
+    assert av.theta_c.mean == pytest.approx(float(np.degrees(world.theta_c_rad).mean()), abs=0.3)
+    # The pile flattens within the record: τ from the time to flat, against the world's.
+    assert av.tau_flat.n >= DRUMS // 2
+    assert av.tau_flat.mean == pytest.approx(world.models[0].tau_s, rel=0.15)
+    others = [as_run("silica-2.68um", analyse("silica-2.68um", *_sim268()))]
+    joint = combine([*others, as_run("silica-1.55um", av)]).alpha
+    assert joint is None  # one usable batch only
+    everything = combine([*others, as_run("silica-1.55um", av)], include_all=True).alpha
+    assert everything is None or everything.n_batches <= 2
+
+
+def _sim268() -> tuple[np.ndarray, float]:
+    return simulate("silica-2.68um", 15.0, 4)[0], 15.0

@@ -48,7 +48,8 @@ def test_validate_reports_file_field_reason(tmp_path: Path) -> None:
     assert code == 1
     lines = text.splitlines()
     assert lines[0].startswith(f"{bad}: stir.turns: Input should be greater than 0")
-    assert lines[1].endswith("valid (Pe = 6.12, tau = 322 s, creep slope -8.17 deg/decade)")
+    # −ln 10 cos²θ_c/(αPe): the tan law near θ_c = 8°.
+    assert lines[1].endswith("valid (Pe = 6.12, tau = 322 s, creep slope -8.01 deg/decade)")
     code, text = run("validate", str(bad), "--json")
     (row,) = json.loads(text)
     assert row["valid"] is False and row["derived"] is None

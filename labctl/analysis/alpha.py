@@ -52,13 +52,13 @@ LOG_START_FACTOR = 3.0
 FLOOR_FRACTION = 0.2
 """The creep window ends where |θ| first falls below this fraction of θ_c."""
 MIN_WINDOW_POINTS = 6
-END_POINTS = 5
+END_POINTS = 7
 """Points at each end of a creep window that fix its end angles."""
 MIN_CREEP_DECADES = 1.0
 """A batch needs its creep to last this many decades beyond the onset (t_floor ≥ 10 t_c)
 for its slope to be a logarithmic-regime slope."""
 OUTLIER_Z = 4.0
-MODEL_LEVELS = 48
+MODEL_LEVELS = 160
 """Angles at which the model curve is evaluated over a window."""
 
 _T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179)
@@ -140,7 +140,7 @@ def creep_window(
     # where the window's straight line would not be.
     k = min(END_POINTS, n // 3)
     ends = [
-        float(np.polyval(np.polyfit(xo[sl], yw[sl], 1), x))
+        float(np.polyval(np.polyfit(xo[sl], yw[sl], 2), x))
         for sl, x in ((slice(0, k), float(xo[0])), (slice(n - k, n), float(xo[-1])))
     ]
     return CreepWindow(

@@ -75,7 +75,9 @@ FAST_SPAN_DEG = 4.0
 """Frames more than this above the straight-line break (a first guess of θ_c) are left
 out: the fast branch's simple flow law describes the end of the fast phase, not a pile
 flowing down from 45°."""
-GRID_POINTS = 20
+GRID_POINTS = 32
+ONSET_SPAN = 10.0
+"""The onset time is searched within this factor of the straight-line break's time."""
 FINE_POINTS = 5
 MAX_ONSET_S = 1000.0
 
@@ -466,8 +468,9 @@ def _half_width(prof: _Profile, best: FloatArray, level: float) -> float:
 
 def _prepare(
     t_s: ArrayLike, theta_deg: ArrayLike, tail_fraction: float
-) -> tuple[FloatArray, FloatArray, float]:
-    """Sorted finite points before the pile nears flat, |θ|, and the curve's sign."""
+) -> tuple[FloatArray, FloatArray, float, float | None]:
+    """Sorted finite points before the pile nears flat, |θ|, the curve's sign, and the
+    straight-line break's time (s; None without one)."""
     t_all = np.asarray(t_s, dtype=np.float64)
     th_all = np.asarray(theta_deg, dtype=np.float64)
     good = np.isfinite(t_all) & np.isfinite(th_all) & (t_all > 0)
@@ -487,13 +490,14 @@ def _prepare(
     # The fast branch describes the end of the fast phase only: drop the early frames of a
     # tilt far above θ_c, more than FAST_SPAN_DEG above the straight-line break.
     try:
-        cut = abs(two_regime_fit(t, y).theta_c_deg) + FAST_SPAN_DEG
+        hinge = two_regime_fit(t, y)
     except ValueError:
-        cut = math.inf
+        return t, y, sign, None
+    cut = abs(hinge.theta_c_deg) + FAST_SPAN_DEG
     first = int(np.argmax(y <= cut))
     if y[first] <= cut and t.size - first >= 8:
         t, y = t[first:], y[first:]
-    return t, y, sign
+    return t, y, sign, hinge.t_break_s
 
 
 @dataclass(frozen=True)
@@ -517,11 +521,15 @@ def _fit_curve(
     fine_points: int,
     max_onset_s: float,
 ) -> _CurveFit:
-    t, y_theta, sign = _prepare(t_s, theta_deg, tail_fraction)
+    t, y_theta, sign, t_break = _prepare(t_s, theta_deg, tail_fraction)
     y = tan_deg(y_theta)  # the fit works in u = tan θ (see the module docstring)
     a0 = _slope_guess_a(t, y)
     t_hi = max(min(max_onset_s, float(t[-1]) / 10.0), float(t[min(4, t.size - 1)]))
-    coarse = np.concatenate(([0.0], np.geomspace(float(t[0]), t_hi, grid_points - 1)))
+    t_lo = float(t[0])
+    if t_break is not None:
+        # The onset lies within a decade of the straight-line break: grid densely there.
+        t_lo, t_hi = max(t_lo, t_break / ONSET_SPAN), max(min(t_hi, t_break * ONSET_SPAN), t_lo)
+    coarse = np.concatenate(([0.0], np.geomspace(t_lo, t_hi, grid_points - 1)))
     if rho_given is None:
         # The ordinary pass only measures ρ: a coarser grid is enough.
         sparse = coarse[::2]
@@ -591,9 +599,10 @@ def creep_onset_fit(
     those values; ``serial_correlation``, when given, is
     the ρ of the AR(1) errors (else measured by a first, ordinary least-squares pass).
     The curve is used up to the first point below ``tail_fraction`` of its early |θ|.
-    The onset time is profiled over 0 and ``grid_points`` − 1 log-spaced values from the
-    first frame to the earlier of ``max_onset_s`` and a tenth of the record, then over
-    ``fine_points`` around the best. Raises ``ValueError`` with fewer than 8 usable points.
+    The onset time is profiled over 0 and ``grid_points`` − 1 log-spaced values within a
+    factor ``ONSET_SPAN`` of the straight-line break (and between the first frame and the
+    earlier of ``max_onset_s`` and a tenth of the record), then over ``fine_points``
+    around the best. Raises ``ValueError`` with fewer than 8 usable points.
     """
     return _fit_curve(
         t_s,

@@ -13,7 +13,7 @@ rms residual)`` (``None`` when not reached), and τ from it
 Bad drums. A drum is left out of its avalanche's summaries, with the reasons in ``flags``,
 when its fits disagree with its own data or with the other drums: no fit; a θ_c off the
 other drums' (a break far above θ_c); a creep window that starts above its θ_c (inside the
-fast phase) or no window; a creep slope or α off the others' spread; a fit whose rms
+fast phase); a creep slope or α off the others' spread; a fit whose rms
 residual is many times the others'. "Off" is more than ``OUTLIER_Z`` robust standard
 deviations from the median (:func:`~labctl.analysis.alpha.robust_summary`).
 
@@ -269,10 +269,8 @@ def _flag_drums(drums: list[DrumResult]) -> list[DrumResult]:
     flags: list[list[str]] = [[] for _ in drums]
     for k, d in enumerate(drums):
         if d.onset is None:
-            flags[k].append("no fit")
-        elif d.slope is None:
-            flags[k].append("no creep window")
-        elif abs(d.slope.theta_from_deg) >= d.onset.theta_c_deg:
+            flags[k].append(f"no fit ({d.problem})")
+        elif d.slope is not None and abs(d.slope.theta_from_deg) >= d.onset.theta_c_deg:
             flags[k].append(
                 f"creep window starts at {abs(d.slope.theta_from_deg):.2f}°, above its θ_c "
                 f"{d.onset.theta_c_deg:.2f}° (inside the fast phase)"
@@ -320,7 +318,10 @@ def _alpha_problem(drums: Sequence[DrumResult], lower_bound: bool) -> str:
         if d.slope is not None and d.onset is not None and d.onset.t_c_s > 0
     ]
     if not spans:
-        return "no drum has a creep window"
+        return (
+            "no drum has a creep window: the pile nears flat before the window could start "
+            "(low Pe: the measurable part of the curve is the end of the fast phase)"
+        )
     span = float(np.median(spans))
     if span < MIN_CREEP_DECADES:
         return (
