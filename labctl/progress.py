@@ -326,6 +326,11 @@ class ProgressPublisher:
         if pending is not None:
             self.snapshot(pending[0], pending[1], pending[2], force=True)
 
+    def timing(self) -> tuple[dt.datetime | None, dt.datetime | None]:
+        """The run's ETA and its next scheduled capture (UTC on the run's clock)."""
+        with self._lock:
+            return parse_utc(self.state["eta_utc"]), parse_utc(self.state["next_capture_utc"])
+
     def close(self, status: str, reason: str) -> None:
         """The run ended: stop the heartbeat and write the final state."""
         self._stop.set()

@@ -10,6 +10,7 @@ so stdout stays machine-readable.
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import io
 import sys
 from collections.abc import Iterator
@@ -19,6 +20,7 @@ from typing import Any, TextIO, cast
 
 from labctl.engine import DrumReading, Reporter
 from labctl.errors import UserError
+from labctl.report import ShowsTiming
 from labctl.runner import RunEnd
 
 
@@ -66,6 +68,13 @@ class FanoutReporter:
     def note(self, text: str) -> None:
         for r in self.reporters:
             r.note(text)
+
+    def show_timing(
+        self, eta_utc: dt.datetime | None, next_capture_utc: dt.datetime | None
+    ) -> None:
+        for r in self.reporters:
+            if isinstance(r, ShowsTiming):
+                r.show_timing(eta_utc, next_capture_utc)
 
 
 @dataclass

@@ -60,6 +60,7 @@ from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
 from labctl.protocol import LoadedProtocol, Protocol, capture_times_s
+from labctl.report import ShowsTiming
 from labctl.rig import Rig, build_rig
 
 if TYPE_CHECKING:
@@ -184,7 +185,8 @@ class StoreRecorder:
 
 
 class PublishingReporter:
-    """The operator's reporter, with every step also published in the progress file."""
+    """The operator's reporter, with every step also published in the progress file, and
+    the ETA and next capture shown to it during the record."""
 
     def __init__(self, inner: Reporter, publisher: ProgressPublisher) -> None:
         self.inner = inner
@@ -200,6 +202,8 @@ class PublishingReporter:
     def live(
         self, time_s: float, reading: DrumReading, frames_done: int, frames_total: int
     ) -> None:
+        if isinstance(self.inner, ShowsTiming):
+            self.inner.show_timing(*self.publisher.timing())
         self.inner.live(time_s, reading, frames_done, frames_total)
 
     def note(self, text: str) -> None:

@@ -4,9 +4,10 @@ Captures keep to the schedule even if estimation is slower: the main thread capt
 the scheduled times (or as soon as the camera is free, when it is late) and hands each
 frame to a worker thread that estimates θ and writes the record (a frame counts as recorded
 only once it and its θ are on disk). The queue between them is bounded; estimation may
-lag, it never blocks the camera unless the lag exceeds the queue (then the lag is logged as
-an event). On any error the stage is halted first, then every frame already captured is
-written before the error propagates.
+lag, it never blocks the camera unless the lag exceeds the queue; such a lag is logged
+twice, when it starts and when the queue is half empty again, with its size (captures that
+waited, for how long). On any error the stage is halted first, then every frame already
+captured is written before the error propagates.
 """
 
 from __future__ import annotations
@@ -48,6 +49,30 @@ class _WorkItem:
     """Stage angle read at the capture, degrees (NaN if the read failed)."""
     meter_stage_deg: float
     """Stage angle given to the θ meter: the last one read, degrees."""
+
+
+@dataclass
+class _Lag:
+    """One stretch of captures that waited for the estimation (logged at its start and end)."""
+
+    first: int
+    """The first capture that waited."""
+    captures: int = 0
+    waited_s: float = 0.0
+    """Clock seconds the captures spent waiting, in all."""
+    longest_s: float = 0.0
+
+    def waited(self, duration_s: float) -> None:
+        self.captures += 1
+        self.waited_s += duration_s
+        self.longest_s = max(self.longest_s, duration_s)
+
+    def ended(self, next_capture: int) -> str:
+        return (
+            f"estimation caught up: {self.captures} of captures {self.first} to "
+            f"{next_capture - 1} waited, {self.waited_s:.1f} s in all (clock), the longest "
+            f"{self.longest_s:.1f} s"
+        )
 
 
 class RecordPipeline:
@@ -112,6 +137,7 @@ class RecordPipeline:
         self, step: Record, tilt_end_s: float, work: queue.Queue[_WorkItem | None]
     ) -> None:
         consecutive_failures = 0
+        lag: _Lag | None = None
         for i, t_rel in enumerate(step.times_s):
             if self._early_stop.is_set():
                 self.reporter.note(f"every drum below {step.stop_below_deg:g} deg: stopping")
@@ -135,11 +161,23 @@ class RecordPipeline:
             item = _WorkItem(frame.time_s - tilt_end_s, frame, stage_deg, self.stage.last_deg)
             try:
                 work.put_nowait(item)
+                if lag is not None and work.qsize() <= work.maxsize // 2:
+                    self._event(lag.ended(i))  # the queue is half empty again: caught up
+                    lag = None
             except queue.Full:
-                self._event("estimation lagging: capture waits")
+                if lag is None:
+                    lag = _Lag(first=i)
+                    self._event(
+                        f"estimation lagging: capture waits (from capture {i}, "
+                        f"{work.maxsize} frames queued)"
+                    )
+                waited_from = self.halt.clock.now_s()
                 work.put(item)
+                lag.waited(self.halt.clock.now_s() - waited_from)
             if stage_error is not None:
                 raise stage_error
+        if lag is not None:
+            self._event(lag.ended(len(step.times_s)))
 
     @staticmethod
     def _finish_worker(work: queue.Queue[_WorkItem | None], worker: threading.Thread) -> None:
