@@ -25,7 +25,7 @@ class EstimateMeter:
     """:class:`~labctl.engine.ThetaMeter` for a protocol (``rig`` is unused but accepted so
     that a meter can be chosen per rig)."""
 
-    def __init__(self, p: Protocol, rig: Any = None) -> None:
+    def __init__(self, p: Protocol, rig: object = None) -> None:
         self.n_drums = p.drum.count
         self.roll_mode = p.estimation.roll
         self.tracker = DrumTracker(

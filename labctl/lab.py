@@ -30,7 +30,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 
 from drivers.stage import M660_MAX_SPEED_DEG_S, StageLimits
 from labctl.errors import InvalidFileError, Problem, UserError
-from labctl.protocol import _pydantic_problems, read_toml
+from labctl.protocol import pydantic_problems, read_toml
 
 SHIPPED = ("rig", "sim", "sim-c867")
 
@@ -337,7 +337,7 @@ def load_lab(name_or_path: str) -> LoadedLab:
 
         if not isinstance(exc, ValidationError):
             raise
-        problems = _pydantic_problems(name_or_path, exc, "lab file format")
+        problems = pydantic_problems(name_or_path, exc, "lab file format")
         raise InvalidFileError(tuple(problems)) from None
     problems = _semantic(name_or_path, lab)
     if problems:

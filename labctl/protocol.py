@@ -289,7 +289,7 @@ def _loc(loc: tuple[int | str, ...]) -> str:
     return ".".join(parts)
 
 
-def _pydantic_problems(
+def pydantic_problems(
     file: str, exc: ValidationError, fmt: str = "protocol format"
 ) -> list[Problem]:
     seen: set[tuple[str, str]] = set()
@@ -383,7 +383,7 @@ def validate_data(file: str, data: Mapping[str, Any]) -> tuple[Protocol | None, 
     try:
         proto = Protocol.model_validate(dict(data))
     except ValidationError as exc:
-        return None, _pydantic_problems(file, exc)
+        return None, pydantic_problems(file, exc)
     problems = semantic_problems(file, proto)
     return (None if problems else proto), problems
 

@@ -65,3 +65,48 @@ def test_simulators_use_only_clock_and_physics_of_labctl() -> None:
 def test_the_clock_is_a_leaf() -> None:
     mods = imports_of(ROOT / "labctl" / "clock.py")
     assert not {m for m in mods if m.split(".")[0] in ("labctl", "drivers", "simulators")}
+
+
+def _imported_names(path: Path) -> set[str]:
+    """Every module ``path`` imports, with ``from a.b import c`` also counted as ``a.b.c``
+    (``c`` may be a module of package ``a.b``)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+    return out
+
+
+def _package_of(path: Path) -> str:
+    return ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])
+
+
+def test_private_modules_are_imported_only_inside_their_package() -> None:
+    """A package shows one face: its ``__init__``. ``labctl.store._writer`` and the like are
+    imported only by modules of the same package (tests may look inside)."""
+    offenders: dict[str, list[str]] = {}
+    for top in ("labctl", "drivers", "simulators", "benchmarks"):
+        for path in sorted((ROOT / top).rglob("*.py")):
+            here = _package_of(path)
+            bad = []
+            for name in _imported_names(path):
+                parts = name.split(".")
+                for i, part in enumerate(parts):
+                    if part.startswith("_") and not part.startswith("__"):
+                        owner = ".".join(parts[:i])
+                        if here != owner and not here.startswith(owner + "."):
+                            bad.append(name)
+                        break
+            if bad:
+                offenders[str(path.relative_to(ROOT))] = sorted(bad)
+    assert offenders == {}
+
+
+def test_the_quality_enum_is_a_leaf() -> None:
+    """Estimator, engine and store all import labctl.quality, so it imports none of them."""
+    mods = imports_of(ROOT / "labctl" / "quality.py")
+    assert not {m for m in mods if m.split(".")[0] in ("labctl", "drivers", "simulators")}

@@ -185,7 +185,7 @@ def _same_series(a: NDArray[np.float64], values: Any) -> bool:
     return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=True))
 
 
-def _scalar_str(ds: Any) -> str:
+def _scalar_str(ds: h5py.Dataset) -> str:
     return str(ds.asstr()[()])
 
 
@@ -199,9 +199,9 @@ class RunFile:
     ``avalanches`` (tuple of :class:`Avalanche`), ``events`` (tuple of :class:`Event`).
     """
 
-    def __init__(self, path: Path, f: Any) -> None:
+    def __init__(self, path: Path, f: h5py.File) -> None:
         self.path = path
-        self._f: Any = f
+        self._f: h5py.File = f
         a = f.attrs
         if "status" not in a or "labctl_run_format" not in a:
             raise RunFileError(f"{path}: an HDF5 file, but not a labctl run file")
@@ -231,7 +231,7 @@ class RunFile:
 
     # -- loading ----------------------------------------------------------------------
 
-    def _committed(self, group: Any, *datasets: Any) -> int:
+    def _committed(self, group: h5py.Group, *datasets: h5py.Dataset) -> int:
         n = int(group.attrs[N_COMMITTED])
         if n < 0:
             raise RunFileError(f"{self.path}: {group.name} has a negative committed count")

@@ -19,7 +19,7 @@ from typing import Any, Self, TypeVar
 import h5py
 import numpy as np
 from h5py import h5f, h5p, h5s, h5t
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike, DTypeLike, NDArray
 
 from labctl import __version__
 from labctl.quality import QUALITY_CODES, Quality
@@ -98,7 +98,7 @@ def _structure_note() -> str:
     return tuning_text() if not problem else f"HDF5 defaults: {problem}"
 
 
-def _create_h5(path: Path) -> Any:
+def _create_h5(path: Path) -> h5py.File:
     """Create ``path`` (must not exist) as a run file: HDF5's earliest format (superblock
     without status flags, so a crashed file opens with plain h5py), features capped at
     HDF5 1.10 for older readers (h5wasm, MATLAB), structures sized by
@@ -136,7 +136,7 @@ class _Column:
     """One per-record dataset, grown and written one row at a time through the low-level
     API (about 15 µs per row instead of 50 µs through ``Dataset.__setitem__``)."""
 
-    def __init__(self, dset: Any, *, typed_memory: bool = False) -> None:
+    def __init__(self, dset: h5py.Dataset, *, typed_memory: bool = False) -> None:
         # ``typed_memory``: describe the memory buffer with the dataset's full numpy type
         # (vlen frames as object arrays, the quality enum as uint8), not the bare array's.
         self.dset = dset
@@ -157,7 +157,7 @@ class _Column:
             self.dset.id.set_extent((n_rows, *self.tail))
 
 
-def _dims(dset: Any, *scales: Any) -> None:
+def _dims(dset: h5py.Dataset, *scales: h5py.Dataset) -> None:
     """Attach one dimension scale per axis of ``dset`` (time first, then drum)."""
     for axis, scale in enumerate(scales):
         dset.dims[axis].attach_scale(scale)
@@ -173,7 +173,14 @@ def viewer_style(axes_scales: Sequence[str]) -> str:
     )
 
 
-def _grow(parent: Any, name: str, dtype: Any, tail: tuple[int, ...], rows: int, **kw: Any) -> Any:
+def _grow(
+    parent: h5py.Group,
+    name: str,
+    dtype: DTypeLike,
+    tail: tuple[int, ...],
+    rows: int,
+    **kw: object,
+) -> h5py.Dataset:
     return parent.create_dataset(
         name,
         shape=(0, *tail),
@@ -210,9 +217,9 @@ class WriterStats:
 @dataclass
 class _AvalancheState:
     index: int
-    group: Any
-    theta_group: Any
-    stage_group: Any
+    group: h5py.Group
+    theta_group: h5py.Group
+    stage_group: h5py.Group
     columns: dict[str, _Column]
     stage_columns: dict[str, _Column]
     rows: int = 0
