@@ -17,11 +17,11 @@ import pytest
 
 from labctl.clock import VirtualClock
 from simulators.c867 import (
-    C867Controller,
     C867Emulator,
     GcsFramer,
     format_reply,
 )
+from simulators.c867_gcs import C867Controller
 from simulators.c867_model import C867Config
 from simulators.kinematics import AxisKinematics
 

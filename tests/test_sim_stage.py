@@ -21,7 +21,7 @@ from drivers.errors import (
 )
 from drivers.stage import StageLimits
 from labctl.clock import VirtualClock
-from simulators.c867 import C867Controller
+from simulators.c867_gcs import C867Controller
 from simulators.c867_model import C867Config
 from simulators.faults import C867Faults, CommandFault, EventCounter, FaultSchedule
 from simulators.kinematics import AxisKinematics
