@@ -35,6 +35,11 @@ What the driver adds to pipython:
 Thread safety: one lock serialises every exchange, so ``stop()`` may be called from another
 thread while one waits on target; it goes out between two polls. Angles are degrees,
 speeds deg/s, accelerations deg/s², times seconds.
+
+Why this module is long (about 700 lines): it is one driver whose every call goes through
+the same exchange rules (lock, reply timeout, error register read-back, link retries and
+reconnects); the motion rules it shares with the simulated stage are in
+:mod:`drivers.stage` (``MotionLogic``, ``make_ready``).
 """
 
 from __future__ import annotations

@@ -1,5 +1,13 @@
 """The parent side of the Nikon backend: :class:`NikonCamera`, its watchdog times, retry
-policy, statistics and events (what it does for a long acquisition: :mod:`drivers.nikon`)."""
+policy, statistics and events (what it does for a long acquisition: :mod:`drivers.nikon`).
+
+Why this module is long (about 780 lines): :class:`NikonCamera` is one state machine —
+worker, session, settings and the retry rules of one capture interlock (a retry may recycle
+the session, a reconnect re-applies every setting, a watchdog kill drops the worker) — and
+its methods share that state under one lock. What does not share it is elsewhere: the error
+table (``_errors``), widget choices (``_choices``), the worker process (``_worker``) and its
+pipe (``_ipc``).
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,12 @@
-"""The run-file writer, :class:`RunWriter` (layout and guarantees: :mod:`labctl.store`)."""
+"""The run-file writer, :class:`RunWriter` (layout and guarantees: :mod:`labctl.store`).
+
+Why this module is long (about 800 lines): it is one class whose methods together are the
+crash-safety protocol — journal line, HDF5 data, committed counters, each flushed and
+fsynced in that order, the disk reserve, the roll-back and close after a failed write. Split
+apart, no single piece could be read as correct on its own. What is not part of that
+protocol lives beside it: the file's structure in ``_structure``, disk rules in ``_disk``,
+signal holding in ``_signals``, recovery in ``_recovery``.
+"""
 
 from __future__ import annotations
 
