@@ -2,7 +2,8 @@
 
 Each kill starts ``labctl run PROTOCOL --sim`` as an operator would, waits until its run
 file exists (the journal holds the first event, written after the file was created and
-fsynced), sleeps a random time and sends SIGKILL. What was acknowledged is read from the
+fsynced) — for half of the kills also until the record acknowledged its first frame —
+sleeps a random time and sends SIGKILL. What was acknowledged is read from the
 run's ``progress.json``, which the runner replaces only after the run file acknowledged a
 frame (``RunWriter.record`` returned: journal line, data and committed-row counter fsynced).
 
@@ -41,8 +42,9 @@ EARLY_S = 0.4
 """Half the kills come within this time (s) of the run file's creation, when the run is
 still stirring, sedimenting, zeroing or tilting, or writing its first frames."""
 LATE_S = 3.5
-"""The others come up to this time (s) after it, during the record (the default 400-frame
-record takes about 40 s on the simulated rig, so no kill meets the end of the run)."""
+"""The others come up to this time (s) after the record's first acknowledged frame (the
+default 400-frame record takes about 40 s on the simulated rig, so no kill meets the end of
+the run; timed from the record, not the file, they meet it however loaded the machine)."""
 STARTUP_TIMEOUT_S = 60.0
 
 
@@ -78,9 +80,28 @@ def _wait_for_run_file(out_dir: Path, proc: subprocess.Popen[bytes]) -> Path:
     raise AssertionError("labctl run did not create its run file in time")
 
 
-def kill_and_check(out_dir: Path, delay_s: float, protocol: str = PROTOCOL) -> KillResult:
-    """Start ``labctl run PROTOCOL --sim``, SIGKILL it ``delay_s`` after its run file
-    exists, and check the file strictly (see the module docstring)."""
+def _wait_for_frames(journal: Path, frames: int, proc: subprocess.Popen[bytes]) -> None:
+    """Until the run's progress file counts ``frames`` acknowledged frames."""
+    progress = journal.parent / "progress.json"
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"labctl run ended before it was killed (exit {proc.returncode})")
+        try:
+            if int(json.loads(progress.read_text())["frames"]) >= frames:
+                return
+        except (OSError, ValueError, KeyError):
+            pass  # not written yet, or replaced while read
+        time.sleep(0.005)
+    raise AssertionError(f"labctl run did not acknowledge {frames} frames in time")
+
+
+def kill_and_check(
+    out_dir: Path, delay_s: float, protocol: str = PROTOCOL, *, after_frames: int = 0
+) -> KillResult:
+    """Start ``labctl run PROTOCOL --sim``, SIGKILL it ``delay_s`` after its run file exists
+    (and, with ``after_frames``, once that many frames were acknowledged), and check the
+    file strictly (see the module docstring)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     stdout = out_dir / "stdout.txt"
     with stdout.open("wb") as sink:
@@ -92,6 +113,8 @@ def kill_and_check(out_dir: Path, delay_s: float, protocol: str = PROTOCOL) -> K
         )
         try:
             journal_path = _wait_for_run_file(out_dir, proc)
+            if after_frames:
+                _wait_for_frames(journal_path, after_frames, proc)
             time.sleep(delay_s)
             proc.send_signal(signal.SIGKILL)
         finally:
@@ -164,9 +187,13 @@ def check_killed_run(journal_path: Path, delay_s: float, step: str) -> KillResul
 
 def test_sigkill_at_random_moments_loses_no_acknowledged_frame(tmp_path: Path) -> None:
     rng = random.Random(20261213)
-    delays = [rng.uniform(0.0, EARLY_S) for _ in range(N_KILLS // 2)]
-    delays += [rng.uniform(EARLY_S, LATE_S) for _ in range(N_KILLS - len(delays))]
-    results = [kill_and_check(tmp_path / f"kill-{i:02d}", d) for i, d in enumerate(delays)]
+    early = [rng.uniform(0.0, EARLY_S) for _ in range(N_KILLS // 2)]
+    late = [rng.uniform(0.0, LATE_S) for _ in range(N_KILLS - len(early))]
+    results = [kill_and_check(tmp_path / f"kill-{i:02d}", d) for i, d in enumerate(early)]
+    results += [
+        kill_and_check(tmp_path / f"kill-late-{i:02d}", d, after_frames=1)
+        for i, d in enumerate(late)
+    ]
     failures = [(r.delay_s, r.step, r.problems) for r in results if not r.ok]
     assert not failures
     # The kills met the run before its first frame and in the middle of the record.
