@@ -86,7 +86,6 @@ def test_a_failing_command_is_reported_not_raised(tmp_path: Path) -> None:
 
 
 def test_apprise_urls_without_apprise_are_refused_in_one_line(tmp_path: Path) -> None:
-    pytest.importorskip("labctl.notify")
     from labctl.notify import apprise_available
 
     if apprise_available():

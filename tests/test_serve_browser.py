@@ -6,7 +6,8 @@ is shown; then a frame appended to a live run's journal reaches the chart by the
 polling. The screenshot is kept in ``test-artifacts/serve-page.png``.
 
 Chromium comes from Debian (``.ci/run`` installs it); Playwright never downloads a browser.
-Outside CI a machine without ``/usr/bin/chromium`` skips this file; in CI it fails.
+A machine without ``/usr/bin/chromium`` skips this file; where every test must run
+(``LABCTL_REQUIRE_ALL_TESTS``, set by CI) it fails.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from playwright import sync_api as playwright_api
 
 from labctl.store import encode_line
 
@@ -35,12 +37,9 @@ CHROMIUM_ARGS = [
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 ROOT = Path(__file__).resolve().parent.parent
 
-if not CHROMIUM.exists():
-    if os.environ.get("CI"):
-        raise RuntimeError("CI needs Debian's chromium (.ci/run installs it)")
-    pytest.skip("no /usr/bin/chromium on this machine", allow_module_level=True)
-
-playwright_api = pytest.importorskip("playwright.sync_api")
+pytestmark = pytest.mark.environment(
+    None if CHROMIUM.exists() else f"no {CHROMIUM} on this machine (Debian's chromium package)"
+)
 
 
 @pytest.fixture(scope="module")
