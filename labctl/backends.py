@@ -234,7 +234,7 @@ def _sim_camera(ctx: Context) -> Built[Camera]:
     bench = ctx.require_bench()
     section = ctx.lab.faults.camera
     faults = CameraFaults.from_section(section.model_dump() if section is not None else {})
-    camera = SimCamera.from_section(ctx.lab.sim, bench.renderer, ctx.clock, faults)
+    camera = SimCamera.from_section(ctx.lab.camera, ctx.lab.sim, bench.renderer, ctx.clock, faults)
     return Built(camera, [camera.close], faults_injected=camera.faults_injected, truth=bench.truth)
 
 

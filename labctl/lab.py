@@ -34,6 +34,12 @@ from labctl.protocol import pydantic_problems, read_toml
 
 SHIPPED = ("rig", "sim", "sim-c867")
 
+D7100_CAPTURE_CYCLE_S = 1.5
+"""The D7100's capture cycle for a JPEG Fine still to SDRAM, downloaded over USB 2.0, s:
+public reports give 1–2 s (../shared/specs/gphoto2-camera.md §2.6: gphoto2#8 "around 2
+seconds", python-gphoto2#63 1.1 s on a D5600, libgphoto2#309 1.0 s + 0.16 s read);
+re-measure on the rig."""
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
@@ -90,6 +96,22 @@ class CameraSection(_Section):
     session_capture_limit: int | None = Field(
         default=None, ge=1, description="recycle the gphoto2 session every N captures"
     )
+    capture_cycle_s: float = Field(
+        default=D7100_CAPTURE_CYCLE_S,
+        gt=0,
+        le=60,
+        allow_inf_nan=False,
+        description="the body's capture cycle, s: trigger to image downloaded; the camera "
+        "is busy that long (D7100, JPEG Fine to SDRAM over USB 2.0: about 1.5 s)",
+    )
+    keep_awake_s: float = Field(
+        default=60.0,
+        gt=0,
+        le=3600,
+        allow_inf_nan=False,
+        description="during a longer gap between captures the session is kept awake by a "
+        "cheap read (the battery level) every this many seconds",
+    )
 
 
 class SimSection(_Section):
@@ -100,7 +122,6 @@ class SimSection(_Section):
     )
     camera_roll_deg: float = Field(default=0.3, ge=-10, le=10, allow_inf_nan=False)
     jpeg_quality: int = Field(default=92, ge=50, le=100)
-    capture_latency_s: float = Field(default=0.05, ge=0, le=10)
     reference_duration_s: float = Field(default=2.0, ge=0, le=120)
 
 

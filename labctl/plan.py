@@ -15,11 +15,11 @@ from __future__ import annotations
 import datetime as dt
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from drivers.stage import MotionLogic
 from labctl.lab import Lab
-from labctl.protocol import Protocol
+from labctl.protocol import Protocol, pile_model
 from labctl.steps import (
     Finish,
     MakeReady,
@@ -33,10 +33,12 @@ from labctl.steps import (
     build_steps,
 )
 
+FAST_REGIME_MIN_FRAMES = 5
+"""Frames a record should take during the fast avalanche (θ_start → θ_c) at least: fewer
+cannot show the shape of its law."""
+
 REFERENCE_MOVE_S = 5.0
 """Typical time of the C-867's FRF reference move (estimate; it depends on the start angle)."""
-ZERO_FRAME_S = 2.0
-"""Time to capture and download one frame on the real D7100 (SDRAM, estimate)."""
 
 FRAME_BYTES_ESTIMATE = {
     "JPEG Fine": 12_000_000,
@@ -77,7 +79,7 @@ class RigTiming:
         return cls(
             motion=MotionLogic(lab.stage.limits()),
             make_ready_s=lab.sim.reference_duration_s if simulated_stage else REFERENCE_MOVE_S,
-            capture_s=lab.sim.capture_latency_s if lab.camera.backend == "sim" else ZERO_FRAME_S,
+            capture_s=lab.camera.capture_cycle_s,
         )
 
     def polled_s(self, duration_s: float) -> float:
@@ -105,6 +107,16 @@ class PlannedStep:
     """When each capture of the step starts, s from the step's start (for a record: from
     the end of the tilt), as the camera will really take them."""
     detail: str
+    fast_regime_s: float | None = None
+    """Records: how long the fast avalanche lasts after the tilt (θ_start → θ_c), s (None
+    for other steps, 0 when θ_start is below θ_c)."""
+
+    @property
+    def fast_regime_frames(self) -> int:
+        """Frames of a record taken during its fast regime."""
+        if self.fast_regime_s is None:
+            return 0
+        return sum(1 for t in self.frame_times_s if t < self.fast_regime_s)
 
     @property
     def name(self) -> str:
@@ -128,6 +140,8 @@ class Plan:
 
     steps: tuple[PlannedStep, ...]
     frame_bytes: int
+    warnings: tuple[str, ...] = ()
+    """What will not go as the protocol intends on this rig (one line each)."""
 
     @property
     def duration_s(self) -> float:
@@ -146,8 +160,9 @@ class Plan:
 
     def as_dict(self, start: dt.datetime | None = None) -> dict[str, object]:
         """JSON form, with end times if ``start`` is given."""
-        rows: list[dict[str, object]] = [
-            {
+        rows: list[dict[str, object]] = []
+        for s in self.steps:
+            row: dict[str, object] = {
                 "avalanche": s.avalanche,
                 "step": s.name,
                 "start_s": s.start_s,
@@ -156,14 +171,17 @@ class Plan:
                 "frame_times_s": list(s.frame_times_s),
                 "detail": s.detail,
             }
-            for s in self.steps
-        ]
+            if s.fast_regime_s is not None:
+                row["fast_regime_s"] = s.fast_regime_s
+                row["fast_regime_frames"] = s.fast_regime_frames
+            rows.append(row)
         out: dict[str, object] = {
             "steps": rows,
             "duration_s": self.duration_s,
             "captures": self.captures,
             "frame_bytes": self.frame_bytes,
             "disk_bytes": self.disk_bytes,
+            "warnings": list(self.warnings),
         }
         if start is not None:
             out["start"] = start.isoformat(timespec="seconds")
@@ -264,8 +282,100 @@ def _watch_times_s(step: Sediment) -> tuple[float, ...]:
 def make_plan(
     p: Protocol, timing: RigTiming, frame_bytes: int, steps: Sequence[Step] | None = None
 ) -> Plan:
-    """The plan of a run of ``p`` (its steps unless ``steps`` are given) on ``timing``."""
-    return Plan(plan_steps(build_steps(p) if steps is None else steps, timing), frame_bytes)
+    """The plan of a run of ``p`` (its steps unless ``steps`` are given) on ``timing``:
+    the records' fast regimes from the protocol's physics, and the warnings."""
+    if steps is None:
+        steps = build_steps(p, capture_cycle_s=timing.capture_s)
+    model = pile_model(p)
+    planned: list[PlannedStep] = []
+    theta_deg = 0.0
+    for s in plan_steps(steps, timing):
+        if isinstance(s.step, Tilt):
+            theta_deg = s.step.theta_start_deg
+        elif isinstance(s.step, Record):
+            fast_s = model.fast_phase_duration_s(math.radians(theta_deg))
+            s = replace(s, fast_regime_s=fast_s)
+            s = replace(s, detail=f"{s.detail}; {_frames_summary(s, timing.capture_s)}")
+        planned.append(s)
+    return Plan(tuple(planned), frame_bytes, plan_warnings(p, planned, timing))
+
+
+def _frames_summary(s: PlannedStep, cycle_s: float) -> str:
+    """When a record's frames are taken, in a few words."""
+    t = s.frame_times_s
+    fast = f"{s.fast_regime_frames} in the fast regime (first {s.fast_regime_s or 0.0:.3g} s)"
+    text = f"{len(t)} frames, {fast}"
+    dense = 0
+    while dense + 1 < len(t) and t[dense + 1] - t[dense] <= cycle_s * (1 + 1e-6):
+        dense += 1
+    if dense >= 2:
+        text += f", back to back every {cycle_s:g} s until {format_duration(t[dense])}"
+    return f"{text}, the last at {format_duration(t[-1])}"
+
+
+def plan_warnings(
+    p: Protocol, planned: Sequence[PlannedStep], timing: RigTiming
+) -> tuple[str, ...]:
+    """A schedule faster than the camera, too few frames in a fast regime, a record past
+    the sample's lifetime: one line each."""
+    out: list[str] = []
+    cycle_s = timing.capture_s
+    for s in planned:
+        step = s.step
+        if not isinstance(step, Record):
+            continue
+        where = f"record {step.avalanche}"
+        late = [real - want for real, want in zip(s.frame_times_s, step.times_s, strict=True)]
+        n_late = sum(1 for d in late if d > 1e-6)
+        if n_late:
+            spacing = p.record.min_interval_s
+            why = "" if spacing is None else f" (record.min_interval_s = {spacing:g} s)"
+            out.append(
+                f"{where}: {n_late} of {len(late)} captures are scheduled closer together than "
+                f"the camera's {cycle_s:g} s capture cycle{why}: they are taken up to "
+                f"{format_duration(max(late))} late"
+            )
+        last_s = s.frame_times_s[-1]
+        if last_s > p.record.duration_s * (1 + 1e-9):
+            out.append(
+                f"{where}: {len(late)} captures at least {cycle_s:g} s apart do not fit in "
+                f"record.duration_s = {p.record.duration_s:g} s: the last is taken at "
+                f"{format_duration(last_s)}"
+            )
+        fast_s = s.fast_regime_s or 0.0
+        n_fast = s.fast_regime_frames
+        if fast_s > 0 and n_fast < FAST_REGIME_MIN_FRAMES:
+            best = _most_frames_within(fast_s, p.record.first_s, cycle_s)
+            fix = (
+                f"the camera's {cycle_s:g} s cycle allows {best} at most"
+                if best < FAST_REGIME_MIN_FRAMES
+                else f"as densely as the camera allows it would get {best}: drop "
+                "record.min_interval_s or lower record.first_s"
+            )
+            out.append(
+                f"{where}: {n_fast} frames in the fast regime (θ_start → θ_c = "
+                f"{p.theta_c_deg:g} deg in {fast_s:.3g} s), fewer than "
+                f"{FAST_REGIME_MIN_FRAMES}; {fix}"
+            )
+        lifetime_s = p.sample.lifetime_s
+        record_end_s = s.start_s + s.duration_s
+        if record_end_s > lifetime_s:
+            after = sum(1 for t in s.frame_times_s if s.start_s + t > lifetime_s)
+            out.append(
+                f"{where} ends {format_duration(record_end_s)} after the run starts, past the "
+                f"sample's lifetime of {format_duration(lifetime_s)} (sample.lifetime_s): "
+                f"{after} of its frames come later"
+            )
+    return tuple(out)
+
+
+def _most_frames_within(duration_s: float, first_s: float, cycle_s: float) -> int:
+    """Captures a camera of ``cycle_s`` can start before ``duration_s``, from ``first_s``."""
+    if first_s >= duration_s:
+        return 0
+    if cycle_s <= 0:
+        return FAST_REGIME_MIN_FRAMES
+    return math.ceil((duration_s - first_s) / cycle_s - 1e-9)
 
 
 def format_duration(duration_s: float) -> str:
@@ -302,4 +412,5 @@ def format_plan(plan: Plan, start: dt.datetime) -> str:
         f"{format_bytes(plan.disk_bytes)} on disk; started now it ends "
         f"{end.isoformat(sep=' ', timespec='minutes')}"
     )
+    lines.extend(f"warning: {w}" for w in plan.warnings)
     return "\n".join(lines)

@@ -31,6 +31,10 @@ from labctl.errors import InvalidFileError, Problem, UserError
 
 M660_MAX_SPEED_DEG_S = 720.0
 
+SAMPLE_LIFETIME_S_DEFAULT = 36 * 3600.0
+"""How long a filled sample lives by default, s: the seed experiment's samples dried in
+less than 48 h; 36 h is a cautious guess until a batch's own lifetime is measured."""
+
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Speed = Annotated[
     float,
@@ -120,15 +124,19 @@ class Record(_Section):
 
     duration_s: PositiveFloat = Field(description="recording time after the tilt, s")
     frames: int = Field(ge=2, le=1_000_000, description="number of captures")
-    schedule: Literal["log", "linear"] = Field(description="spacing of the captures in time")
+    schedule: Literal["dense-then-log", "log", "linear"] = Field(
+        description="spacing of the captures in time: dense-then-log = every min_interval_s "
+        "(the camera's cycle) at first, then log-spaced, the spacing continuous where they meet"
+    )
     first_s: PositiveFloat = Field(
         default=0.2, description="time of the first capture after the tilt ended, s"
     )
-    min_interval_s: float = Field(
-        default=0.5,
+    min_interval_s: float | None = Field(
+        default=None,
         ge=0,
         allow_inf_nan=False,
-        description="shortest time between captures the camera sustains, s",
+        description="shortest time between captures, s; absent: the lab camera's capture "
+        "cycle (as dense as the camera allows)",
     )
     stop_below_deg: float | None = Field(
         default=None,
@@ -136,6 +144,16 @@ class Record(_Section):
         le=90,
         allow_inf_nan=False,
         description="stop early once every drum is below this |θ|, degrees",
+    )
+
+
+class Sample(_Section):
+    """The filled drums as a sample: how long they can be measured."""
+
+    lifetime_s: PositiveFloat = Field(
+        default=SAMPLE_LIFETIME_S_DEFAULT,
+        description="time after which the filled drums are no longer measurable (they dry), "
+        "s, counted from the start of the run; the plan warns when a record goes past it",
     )
 
 
@@ -196,6 +214,7 @@ class Protocol(_Section):
     sediment: Sediment
     tilt: Tilt
     record: Record
+    sample: Sample = Sample()
     camera: CameraSection = CameraSection()
     estimation: Estimation = Estimation()
     model: Model = Model()
@@ -355,7 +374,10 @@ def semantic_problems(file: str, p: Protocol) -> list[Problem]:
     r = p.record
     if r.first_s >= r.duration_s:
         out.append(Problem(file, "record.first_s", "first capture must come before the end"))
-    elif r.min_interval_s * (r.frames - 1) > r.duration_s - r.first_s:
+    elif (
+        r.min_interval_s is not None
+        and r.min_interval_s * (r.frames - 1) > r.duration_s - r.first_s
+    ):
         out.append(
             Problem(
                 file,
@@ -486,11 +508,13 @@ def derived(p: Protocol) -> dict[str, float]:
     }
 
 
-def capture_times_s(r: Record, min_interval_s: float | None = None) -> NDArray[np.float64]:
+def capture_times_s(r: Record, capture_cycle_s: float = 0.0) -> NDArray[np.float64]:
     """Capture times after the tilt, s: log- or linearly spaced from ``first_s`` to the
-    duration, never closer than ``min_interval_s`` (the record's unless given; early log
-    captures are pushed later)."""
-    spacing_s = r.min_interval_s if min_interval_s is None else min_interval_s
+    duration, never closer than ``min_interval_s`` (absent: the camera's ``capture_cycle_s``;
+    early log captures are pushed later)."""
+    spacing_s = capture_cycle_s if r.min_interval_s is None else r.min_interval_s
+    if r.schedule == "dense-then-log":
+        return dense_then_log_s(r.first_s, r.duration_s, r.frames, spacing_s)
     if r.schedule == "log":
         t = np.geomspace(r.first_s, r.duration_s, r.frames)
     else:
@@ -498,3 +522,31 @@ def capture_times_s(r: Record, min_interval_s: float | None = None) -> NDArray[n
     # t'_i = max_{j<=i} (t_j + (i - j)·m): the running maximum, vectorised.
     steps = np.arange(t.size) * spacing_s
     return np.asarray(np.maximum.accumulate(t - steps) + steps, dtype=np.float64)
+
+
+def dense_then_log_s(
+    first_s: float, duration_s: float, frames: int, spacing_s: float
+) -> NDArray[np.float64]:
+    """``frames`` capture times from ``first_s`` to ``duration_s``, s: every ``spacing_s`` at
+    first, then log-spaced, switching where the log spacing has grown to ``spacing_s``.
+
+    With k dense captures the log part runs from T = first_s + k·spacing_s with ratio
+    1 + spacing_s / T at least, so the spacing never drops below ``spacing_s`` and the
+    density per decade of time is continuous at T. k is the smallest count for which the
+    log part still reaches ``duration_s``; when no k fits, the captures are simply
+    ``spacing_s`` apart.
+    """
+    n = frames
+    if spacing_s <= 0:
+        return np.asarray(np.geomspace(first_s, duration_s, n), dtype=np.float64)
+    k = np.arange(n - 1)
+    t_k = first_s + k * spacing_s
+    reach = np.log(t_k) + (n - 1 - k) * np.log1p(spacing_s / t_k)
+    fits = np.nonzero(reach <= math.log(duration_s))[0]
+    if fits.size == 0:
+        return np.asarray(first_s + np.arange(n) * spacing_s, dtype=np.float64)
+    dense = int(fits[0])
+    t_join = first_s + dense * spacing_s
+    head = first_s + np.arange(dense) * spacing_s
+    tail = np.geomspace(t_join, duration_s, n - dense)
+    return np.asarray(np.concatenate([head, tail]), dtype=np.float64)

@@ -103,15 +103,15 @@ Step = MakeReady | Stir | Sediment | Zero | Tilt | Record | Finish
 
 
 def build_steps(
-    p: Protocol, *, min_interval_s: float | None = None, alternate_stir: bool = True
+    p: Protocol, *, capture_cycle_s: float = 0.0, alternate_stir: bool = True
 ) -> tuple[Step, ...]:
-    """The steps of a run of ``p``.
+    """The steps of a run of ``p`` with a camera of ``capture_cycle_s`` (s; it spaces the
+    captures of a record without ``min_interval_s``).
 
-    ``min_interval_s`` overrides the record's shortest capture spacing (s); the stir
-    direction alternates between avalanches when ``alternate_stir`` (positions stay
-    bounded).
+    The stir direction alternates between avalanches when ``alternate_stir`` (positions
+    stay bounded).
     """
-    times = tuple(float(t) for t in capture_times_s(p.record, min_interval_s))
+    times = tuple(float(t) for t in capture_times_s(p.record, capture_cycle_s))
     sed = p.sediment
     steps: list[Step] = [MakeReady()]
     base_deg = 0.0

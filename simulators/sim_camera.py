@@ -2,22 +2,31 @@
 
 API summary::
 
-    SimCamera(renderer, clock=None, *, jpeg_quality=95, latency_s=0.1, faults=None,
-              serial="SIM-D7100-0001", settings=CameraSettings(iso=200, shutter_s=1/125))
+    SimCamera(renderer, clock=None, *, jpeg_quality=95, capture_cycle_s=1.5, faults=None,
+              serial="SIM-D7100-0001", settings=CameraSettings(iso=200, shutter_s=1/125),
+              auto_off_s=None)
     cam.connect() / cam.close() / cam.identity() / cam.configure(settings) / cam.capture()
+    cam.trigger() / cam.fetch()    the two halves of a capture (the body's cycle between)
+    cam.keep_awake()               a cheap read (battery level) that resets the idle timer
     cam.settings                   the settings as the camera holds them
     cam.attempts                   capture attempts so far (failed ones included)
     encode_jpeg(pixels, quality)   greyscale JPEG bytes (also a frame source for vcamera)
     D7100_ISO_CHOICES, D7100_SHUTTER_CHOICES_S
 
-A capture takes the picture at the clock's current time ``t`` (the frame's ``time_s``),
-renders the world at ``t`` with the current exposure (brightness ∝ shutter × ISO / f²;
+The camera behaves like the D7100 body: a capture is a trigger, which takes the picture
+at the clock's current time ``t`` (the frame's ``time_s``), and a fetch of the image, which
+is in host memory ``capture_cycle_s`` after the trigger (exposure, write to SDRAM and USB
+download of the JPEG; ../shared/specs/gphoto2-camera.md §2.5–2.6). A trigger while the
+previous image was not fetched is refused busy (−110), as the body does (§2.5 c). The
+world is rendered at ``t`` with the current exposure (brightness ∝ shutter × ISO / f²;
 the camera sits on a microscope port without a lens, so ``f_number`` stays ``None``
-unless set), encodes a greyscale JPEG with Pillow, then spends ``latency_s`` on the clock
-(transfer and download) before returning. The frame's ``time_s`` is the moment the world
-was rendered, so the world's truth of a frame is ``world.true_theta_deg(frame.time_s)``
-(:meth:`simulators.bench.Bench.truth`, the one route of the truth into run files); the
-metadata carries the phases, the camera roll and the render scale.
+unless set) and encoded as a greyscale JPEG with Pillow. The frame's ``time_s`` is the
+moment the world was rendered, so the world's truth of a frame is
+``world.true_theta_deg(frame.time_s)`` (:meth:`simulators.bench.Bench.truth`, the one route
+of the truth into run files); the metadata carries the phases, the camera roll and the
+render scale. With ``auto_off_s``, a body left idle (no capture, configure or
+:meth:`~SimCamera.keep_awake` read) that long falls asleep and stops answering (−52) until
+the session is opened again (§2.7).
 
 Faults come from :class:`simulators.faults.CameraFaults` and raise the
 :mod:`drivers.errors` classes with libgphoto2's codes.
@@ -36,11 +45,12 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from drivers.camera import Camera, CameraIdentity, CameraSettings, Frame
-from drivers.errors import CameraConfigError, CameraDisconnectedError
+from drivers.errors import CameraBusyError, CameraConfigError, CameraDisconnectedError, CameraError
 from labctl.clock import Clock
 from simulators.faults import (
     GP_ERROR,
     GP_ERROR_BAD_PARAMETERS,
+    GP_ERROR_CAMERA_BUSY,
     GP_ERROR_IO_USB_FIND,
     GP_ERROR_MODEL_NOT_FOUND,
     CameraFaults,
@@ -92,8 +102,13 @@ class SimCameraSection(Protocol):
 
     @property
     def jpeg_quality(self) -> int: ...
+
+
+class CameraBodySection(Protocol):
+    """The lab file's ``[camera]`` fields the simulated camera reads."""
+
     @property
-    def capture_latency_s(self) -> float: ...
+    def capture_cycle_s(self) -> float: ...
 
 
 class SimCamera(Camera):
@@ -109,41 +124,55 @@ class SimCamera(Camera):
         clock: Clock | None = None,
         *,
         jpeg_quality: int = 95,
-        latency_s: float = 0.1,
+        capture_cycle_s: float = 1.5,
         faults: CameraFaults | None = None,
         serial: str = "SIM-D7100-0001",
         settings: CameraSettings | None = None,
+        auto_off_s: float | None = None,
     ) -> None:
         if not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in [1, 100], got {jpeg_quality}")
-        if latency_s < 0:
-            raise ValueError(f"latency_s must be >= 0, got {latency_s}")
+        if capture_cycle_s < 0:
+            raise ValueError(f"capture_cycle_s must be >= 0, got {capture_cycle_s}")
+        if auto_off_s is not None and auto_off_s <= 0:
+            raise ValueError(f"auto_off_s must be > 0, got {auto_off_s}")
         self.renderer = renderer
         self.clock = clock if clock is not None else renderer.world.clock
         self.jpeg_quality = jpeg_quality
-        self.latency_s = latency_s
+        self.capture_cycle_s = capture_cycle_s
+        """Trigger to image in host memory, s on the clock."""
+        self.auto_off_s = auto_off_s
+        """Idle time after which the body falls asleep, s (None: never)."""
         self.faults = faults if faults is not None else CameraFaults()
         self.serial = serial
         self.counter = EventCounter()
         self._settings = CameraSettings(iso=200, shutter_s=1.0 / 125.0, f_number=None)
         if settings is not None:
             self._settings = self._validated(settings)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._connected = False
         self._away_until_s = -math.inf
         self._seq = 0
+        self._pending: tuple[Frame, float] | None = None
+        """The triggered image not fetched yet, and when it is in host memory (clock s)."""
+        self._last_active_s = self.clock.now_s()
 
     @classmethod
     def from_section(
-        cls, sim: SimCameraSection, renderer: Renderer, clock: Clock, faults: CameraFaults
+        cls,
+        camera: CameraBodySection,
+        sim: SimCameraSection,
+        renderer: Renderer,
+        clock: Clock,
+        faults: CameraFaults,
     ) -> SimCamera:
-        """The simulated camera the lab describes, photographing ``renderer``: ``[sim]``
-        ``jpeg_quality`` and ``capture_latency_s``, the lab's camera ``faults``."""
+        """The simulated camera the lab describes, photographing ``renderer``: ``[camera]``
+        ``capture_cycle_s``, ``[sim]`` ``jpeg_quality``, the lab's camera ``faults``."""
         return cls(
             renderer,
             clock,
             jpeg_quality=sim.jpeg_quality,
-            latency_s=sim.capture_latency_s,
+            capture_cycle_s=camera.capture_cycle_s,
             faults=faults,
         )
 
@@ -165,6 +194,8 @@ class SimCamera(Camera):
                 GP_ERROR_MODEL_NOT_FOUND,
             )
         self._connected = True
+        self._pending = None
+        self._last_active_s = self.clock.now_s()
 
     def close(self) -> None:
         """Close the session (idempotent, never raises)."""
@@ -290,15 +321,60 @@ class SimCamera(Camera):
         return self._settings
 
     def _require_connected(self) -> None:
+        """Raise unless the session is open and the body awake; the body is active now."""
         if not self._connected:
             raise CameraDisconnectedError("camera is not connected", GP_ERROR_IO_USB_FIND)
+        now = self.clock.now_s()
+        idle_s = now - self._last_active_s
+        if self.auto_off_s is not None and idle_s > self.auto_off_s:
+            self._connected = False
+            self.counter.next("asleep")
+            raise CameraDisconnectedError(
+                f"camera does not answer: asleep after {idle_s:.0f} s idle (auto-off "
+                f"{self.auto_off_s:g} s)",
+                GP_ERROR_IO_USB_FIND,
+            )
+        self._last_active_s = now
+
+    def keep_awake(self) -> str:
+        """Read the battery level, a cheap read that keeps the body from falling asleep."""
+        with self._lock:
+            self._require_connected()
+            self.counter.next("keep_awake")
+            return "batterylevel 100%"
 
     # ---------------------------------------------------------------- capture
 
     def capture(self) -> Frame:
-        """Take one picture of the world now; see the module docstring."""
+        """Take one picture of the world now and return it once fetched (a capture cycle
+        later on the clock); see the module docstring."""
+        with self._lock:
+            self.trigger()
+            return self.fetch()
+
+    def fetch(self) -> Frame:
+        """Wait on the clock until the triggered image is in host memory and return it."""
+        with self._lock:
+            if self._pending is None:
+                raise CameraError("no image to fetch: nothing was triggered", GP_ERROR)
+            frame, ready_s = self._pending
+            self.clock.sleep_s(ready_s - self.clock.now_s())
+            self._pending = None
+            self._last_active_s = self.clock.now_s()
+            return frame
+
+    def trigger(self) -> None:
+        """Take the picture now; its image can be fetched a capture cycle later.
+
+        Raises :class:`CameraBusyError` (−110) while the previous image was not fetched.
+        """
         with self._lock:
             self._require_connected()
+            if self._pending is not None:
+                raise CameraBusyError(
+                    "camera busy: I/O in progress (the previous image was not fetched)",
+                    GP_ERROR_CAMERA_BUSY,
+                )
             n = self.counter.next("capture")
             fault = self.faults.capture_fault(n)
             if fault is not None:
@@ -329,8 +405,7 @@ class SimCamera(Camera):
                 metadata=metadata,
             )
             self._seq += 1
-            self.clock.sleep_s(self.latency_s)
-            return frame
+            self._pending = (frame, t_s + self.capture_cycle_s)
 
     def _fail(self, fault: str, n: int) -> None:
         f = self.faults

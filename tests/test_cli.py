@@ -78,7 +78,8 @@ def test_plan_timeline() -> None:
     assert plan["duration_s"] > 48 * 3600
     code, text = run("plan", WATER[1], "--set", "tilt.theta_start_deg=[10, 20]")
     assert code == 0
-    assert text.count(" record ") == 2 and "ends" in text
+    rows = [line.split()[:2] for line in text.splitlines() if line.startswith("  ")]
+    assert [n for n, step in rows if step == "record"] == ["1", "2"] and "ends" in text
 
 
 def test_help_lists_every_command() -> None:

@@ -112,6 +112,9 @@ class FakeCamera(Camera):
         self.settings = settings
         return settings
 
+    def keep_awake(self) -> str:
+        return "awake"
+
     def capture(self) -> Frame:
         self.n += 1
         if self.n in self.fail_at:
@@ -207,12 +210,15 @@ def expected_log_schedule_s(r: Record) -> list[float]:
     times: list[float] = []
     for i in range(r.frames):
         t = r.first_s * ratio**i
-        times.append(max(t, times[-1] + r.min_interval_s) if times else t)
+        gap = r.min_interval_s or 0.0
+        times.append(max(t, times[-1] + gap) if times else t)
     return times
 
 
 def test_step_order_and_schedule() -> None:
-    eng, loaded, _clock, stage, camera, _meter, rec, rep = make(["record.frames=40"])
+    eng, loaded, _clock, stage, camera, _meter, rec, rep = make(
+        ["record.frames=40", "record.schedule=log", "record.min_interval_s=0.5"]
+    )
     out = eng.run()
     assert out.status == "completed" and out.frames == 40
     assert rep.steps == [
@@ -309,3 +315,41 @@ def test_sediment_watch_reports_when_the_pile_formed() -> None:
     # look 120 s into the wait is the first at which the fake sample (settled at 120 s on the
     # clock) shows every pile.
     assert "after 120.0 s" in formed[0]
+
+
+def sleepy_camera_run(keep_awake_s: float) -> tuple[Any, Any]:
+    """A 20 000 s record on a simulated D7100 that falls asleep after 10 min idle."""
+    from simulators.kinematics import AxisKinematics
+    from simulators.render import RenderConfig, Renderer
+    from simulators.sim_camera import SimCamera
+    from simulators.world import SampleConfig, World
+
+    loaded = load_protocol(PROTOCOL, ["record.frames=12", "record.duration_s=20000"])
+    clock = VirtualClock()
+    stage = FakeStage(clock)
+    world = World(SampleConfig(), AxisKinematics(clock), clock, seed=1)
+    camera = SimCamera(Renderer(world, RenderConfig(scale=0.05)), clock, auto_off_s=600.0)
+    rec = ListRecorder()
+    options = EngineOptions(queue_size=4, keep_awake_s=keep_awake_s)
+    eng = Engine(loaded, stage, camera, clock, FakeMeter(clock), rec, StepLog(), options)
+    eng.run()
+    return camera, rec
+
+
+def test_the_camera_is_kept_awake_through_long_gaps() -> None:
+    camera, rec = sleepy_camera_run(keep_awake_s=60.0)
+    events = [str(c[1]) for c in rec.calls if c[0] == "event"]
+    assert len(rec.records) == 12
+    assert not [e for e in events if "gap recorded" in e]
+    assert camera.counter.count("asleep") == 0
+    awake = [e for e in events if "camera kept awake" in e]
+    assert awake and all("batterylevel 100%" in e for e in awake)
+    # Sediment (300 s) and the record's later gaps: about one read a minute of idleness.
+    reads = camera.counter.count("keep_awake")
+    assert 300 < reads < 20300 / 60
+    # Without the reads the body falls asleep: gaps, a reconnect, frames lost.
+    camera, rec = sleepy_camera_run(keep_awake_s=1e9)
+    events = [str(c[1]) for c in rec.calls if c[0] == "event"]
+    assert camera.counter.count("asleep") > 0
+    assert [e for e in events if "asleep after" in e and "gap recorded" in e]
+    assert len(rec.records) < 12

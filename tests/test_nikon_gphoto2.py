@@ -421,6 +421,20 @@ def test_open_identity_close_and_reopen(
 
 
 @needs_vcam
+def test_keep_awake_reads_the_battery_level_in_the_session(
+    make_camera: Callable[..., NikonCamera],
+) -> None:
+    camera = make_camera()
+    assert camera.keep_awake() == "batterylevel 50%"  # opens the session if needed
+    pid = camera.worker_pid
+    assert camera.keep_awake() == "batterylevel 50%"
+    assert camera.stats.keep_awake_reads == 2
+    assert camera.worker_pid == pid and camera.stats.sessions_opened == 1  # the same session
+    frame = camera.capture()
+    assert frame.raw[:2] == b"\xff\xd8"
+
+
+@needs_vcam
 def test_configure_round_trip(make_camera: Callable[..., NikonCamera]) -> None:
     camera = make_camera()
     assert camera.settings() == CameraSettings(

@@ -8,7 +8,9 @@ import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from labctl.cli import main
@@ -131,3 +133,59 @@ def test_the_remaining_steps_resume_at_an_avalanche() -> None:
     assert planned[1].duration_s > 2 * stage.motion.move_duration_s(1080.0, 720.0)
     with pytest.raises(ValueError, match="does not begin an avalanche"):
         remaining_steps(steps, second + 1)
+
+
+def rig_plan(*overrides: str) -> dict[str, Any]:
+    sets = [a for o in overrides for a in ("--set", o)]
+    code, text = run_cli("plan", PROTOCOL, "--lab", "rig", "--json", *sets)
+    assert code == 0, text
+    doc: dict[str, Any] = json.loads(text)
+    return doc
+
+
+def record_row(doc: dict[str, Any]) -> dict[str, Any]:
+    (row,) = [s for s in doc["steps"] if s["step"] == "record"]
+    return row
+
+
+def test_a_schedule_faster_than_the_camera_is_planned_as_the_camera_takes_it() -> None:
+    before = rig_plan("record.schedule=log", "record.min_interval_s=0.5")  # the old schedule
+    row = record_row(before)
+    assert row["frame_times_s"][:4] == pytest.approx([0.2, 1.7, 3.2, 4.7])  # not 0.5 s apart
+    assert row["fast_regime_s"] == pytest.approx(8.4, abs=0.5)
+    assert row["fast_regime_frames"] == 6
+    slow = [w for w in before["warnings"] if "closer together than the camera's 1.5 s" in w]
+    assert len(slow) == 1 and "record.min_interval_s = 0.5 s" in slow[0]
+
+
+def test_the_shipped_schedule_is_as_dense_as_the_camera_and_warns_of_the_sample_age() -> None:
+    after = rig_plan()
+    row = record_row(after)
+    times = np.asarray(row["frame_times_s"])
+    assert row["fast_regime_frames"] == 6 and times.size == 400
+    assert np.diff(times).min() >= 1.5 - 1e-9
+    assert row["duration_s"] == pytest.approx(48 * 3600 + 1.5)
+    (warning,) = after["warnings"]  # 48 h of record, samples live 36 h by default
+    assert "past the sample's lifetime of 36 h 0 min (sample.lifetime_s)" in warning
+    assert rig_plan("sample.lifetime_s=200000")["warnings"] == []
+    code, text = run_cli("plan", PROTOCOL, "--lab", "rig")
+    assert code == 0 and "warning: record 1 ends 48 h 5 min after the run starts" in text
+
+
+def test_too_few_frames_in_the_fast_regime() -> None:
+    lifetime = "sample.lifetime_s=200000"
+    late_start = rig_plan(lifetime, "record.first_s=5")
+    assert record_row(late_start)["fast_regime_frames"] == 3
+    (warning,) = late_start["warnings"]
+    assert "3 frames in the fast regime" in warning and "allows 3 at most" in warning
+    sparse = rig_plan(lifetime, "record.min_interval_s=3")
+    (warning,) = sparse["warnings"]
+    assert "3 frames in the fast regime" in warning and "it would get 6" in warning
+    below = rig_plan(lifetime, "tilt.theta_start_deg=6")  # below θ_c: no fast regime
+    assert record_row(below)["fast_regime_s"] == 0 and below["warnings"] == []
+
+
+def test_a_record_that_cannot_fit_the_camera_is_a_warning() -> None:
+    doc = rig_plan("sample.lifetime_s=1e7", "record.frames=200000")
+    (warning,) = doc["warnings"]
+    assert "200000 captures at least 1.5 s apart do not fit" in warning

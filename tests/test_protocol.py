@@ -47,7 +47,8 @@ def test_every_shipped_protocol_is_valid() -> None:
         assert p.batch.name == path.stem
         assert p.tilt.angles_deg == [15.0]
         assert p.record.duration_s == 48 * 3600
-        assert p.record.schedule == "log"
+        assert p.record.schedule == "dense-then-log"
+        assert p.record.min_interval_s is None  # as dense as the camera allows
 
 
 def test_salt_raises_theta_c() -> None:
@@ -98,7 +99,7 @@ def test_beads_must_be_denser_than_fluid(tmp_path: Path) -> None:
         ("tilt.theta_start_deg=0", "tilt.theta_start_deg"),
         ("record.stop_below_deg=20", "record.stop_below_deg"),
         ("batch.salt_mol_l=0.5", "model.theta_c_deg"),
-        ("record.frames=400000", "record.frames"),
+        ("record.min_interval_s=1000", "record.frames"),
     ],
 )
 def test_physical_sanity(tmp_path: Path, override: str, field: str) -> None:
@@ -156,15 +157,49 @@ def test_derived_numbers() -> None:
 
 
 def test_log_schedule_respects_min_interval() -> None:
-    r = proto.load_protocol(BASE).protocol.record
-    t = proto.capture_times_s(r)
+    shipped = proto.load_protocol(BASE).protocol.record
+    r = shipped.model_copy(update={"schedule": "log", "min_interval_s": 0.5})
+    t = proto.capture_times_s(r, capture_cycle_s=1.5)
     assert t.size == r.frames
     assert t[0] == pytest.approx(r.first_s)
     assert t[-1] == pytest.approx(r.duration_s)
-    assert np.all(np.diff(t) >= r.min_interval_s - 1e-9)
+    assert np.all(np.diff(t) >= 0.5 - 1e-9)  # the protocol's own spacing wins
     late = t[t > 1000]
     ratios = late[1:] / late[:-1]
     assert np.allclose(ratios, ratios[0], rtol=1e-6)  # geometric once spacing is free
+
+
+def test_dense_then_log_follows_the_camera_then_the_log() -> None:
+    r = proto.load_protocol(BASE).protocol.record
+    assert r.schedule == "dense-then-log" and r.min_interval_s is None
+    t = proto.capture_times_s(r, capture_cycle_s=1.5)
+    gaps = np.diff(t)
+    assert t.size == r.frames and t[0] == pytest.approx(r.first_s)
+    assert t[-1] == pytest.approx(r.duration_s)
+    dense = int(np.argmax(~np.isclose(gaps, 1.5)))  # captures back to back at the cycle
+    assert 30 < dense < 60
+    assert np.all(gaps >= 1.5 - 1e-9)
+    ratios = t[dense + 1 :] / t[dense:-1]
+    assert np.allclose(ratios, ratios[0], rtol=1e-9)  # then geometric to the end
+    # The spacing is continuous where they meet: one cycle, grown by under 2 %.
+    assert 1.5 <= gaps[dense] < 1.5 * 1.02
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    frames=st.integers(2, 500),
+    first=st.floats(0.01, 10),
+    duration=st.floats(1000, 2e5),
+    gap=st.floats(0, 3),
+)
+def test_dense_then_log_is_increasing_bounded_and_never_denser_than_the_gap(
+    frames: int, first: float, duration: float, gap: float
+) -> None:
+    t = proto.dense_then_log_s(first, duration, frames, gap)
+    assert t.size == frames and t[0] == pytest.approx(first)
+    assert np.all(np.diff(t) > 0)
+    assert np.all(np.diff(t) >= gap * (1 - 1e-9))
+    assert t[-1] == pytest.approx(duration)  # frames · gap ≤ 1500 s < any duration drawn
 
 
 @settings(max_examples=50, deadline=None)

@@ -1,4 +1,5 @@
-"""The simulated D7100: frames from the world, settings, latency and injected faults."""
+"""The simulated D7100: frames from the world, settings, its capture cycle, falling asleep
+when idle, and injected faults."""
 
 from __future__ import annotations
 
@@ -35,8 +36,8 @@ def make_camera(
     return cam, world, axis, clock
 
 
-def test_capture_renders_the_world_now_and_spends_the_latency() -> None:
-    cam, world, axis, clock = make_camera(seed=3, latency_s=0.25)
+def test_capture_renders_the_world_now_and_takes_the_capture_cycle() -> None:
+    cam, world, axis, clock = make_camera(seed=3, capture_cycle_s=0.25)
     seg = axis.start_move(15.0, 90.0)
     clock.advance_s(seg.t_end_s + 30.0)
     with cam:
@@ -202,4 +203,43 @@ def test_capture_needs_a_session_and_jpeg_encoder_checks_input() -> None:
     assert back.shape == (48, 64) and float(np.abs(back.astype(int) - img).mean()) < 6.0
     with pytest.raises(ValueError):
         encode_jpeg(np.zeros((4, 4, 3), dtype=np.uint8))
-    assert math.isfinite(cam.latency_s)
+    assert math.isfinite(cam.capture_cycle_s)
+
+
+def test_a_capture_takes_the_cycle_and_a_trigger_before_the_fetch_is_busy() -> None:
+    cam, _, _, clock = make_camera(capture_cycle_s=1.5)
+    with cam:
+        t0 = clock.now_s()
+        cam.trigger()
+        assert clock.now_s() == t0  # the shutter fires at once
+        with pytest.raises(CameraBusyError, match="not fetched") as busy:
+            cam.trigger()
+        assert busy.value.code == -110
+        frame = cam.fetch()
+        assert clock.now_s() == pytest.approx(t0 + 1.5)  # the image is in a cycle later
+        assert frame.time_s == t0  # the world's truth of the frame is the one at t0
+        with pytest.raises(CameraError, match="nothing was triggered"):
+            cam.fetch()
+        # Back to back: each capture takes exactly the cycle on the clock, none is refused.
+        times = []
+        for _ in range(4):
+            times.append(cam.capture().time_s)
+        assert np.diff(times) == pytest.approx([1.5] * 3)
+        assert cam.attempts == 5  # the busy trigger was refused before it counted
+
+
+def test_an_idle_body_falls_asleep_unless_kept_awake() -> None:
+    cam, _, _, clock = make_camera(capture_cycle_s=1.5, auto_off_s=600.0)
+    with cam:
+        cam.capture()
+        for _ in range(10):  # 50 min with a read every 5 min: still awake
+            clock.advance_s(300.0)
+            assert cam.keep_awake() == "batterylevel 100%"
+        cam.capture()
+        assert cam.counter.count("keep_awake") == 10
+        clock.advance_s(601.0)
+        with pytest.raises(CameraDisconnectedError, match="asleep after 601 s idle"):
+            cam.capture()
+        assert not cam.connected
+        cam.connect()  # a new session wakes it
+        assert cam.capture().seq == 2

@@ -140,6 +140,7 @@ class NikonStats:
     watchdog_kills: int = 0
     worker_deaths: int = 0
     disconnects: int = 0
+    keep_awake_reads: int = 0
 
 
 @dataclass
@@ -388,6 +389,23 @@ class NikonCamera(Camera):
                 frame = self._capture_once(attempts)
                 if frame is not None:
                     return frame
+
+    def keep_awake(self) -> str:
+        """Read ``batterylevel`` (one widget, not the whole tree): a D7100 left idle for
+        hours stops answering unless the session is kept busy (spec §2.7). Busy answers are
+        retried like any configuration read; a failure propagates (the caller records it,
+        and the next call reconnects if the session was lost)."""
+        with self._lock:
+            self._ensure_session()
+            try:
+                info = self._config_call("get_widget", name="batterylevel", with_value=True)
+            except (CameraDisconnectedError, CameraTimeoutError):
+                self._needs_reconnect = True
+                raise
+            self.stats.keep_awake_reads += 1
+        if info is None:
+            return "batterylevel not offered by this body (the read kept the session busy)"
+        return f"batterylevel {info.get('value')}"
 
     def preview(self) -> Frame:
         """One live-view frame (``metadata['kind'] == 'preview'``); for focusing only.

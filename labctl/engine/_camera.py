@@ -5,10 +5,16 @@ A capture that fails leaves a gap (an event with its cause) and the run goes on;
 that went away is reconnected (and configured again) before the next capture. The run fails
 only after ``max_consecutive_capture_failures`` in a row of a connected camera, or a camera
 away for longer than ``camera_reconnect_timeout_s``.
+
+While the engine waits for the next capture (:meth:`CameraPolicy.idle_until`), the session
+is kept awake: after every ``keep_awake_s`` without a capture the backend makes a cheap read
+(:meth:`~drivers.camera.Camera.keep_awake`), except in the last :data:`KEEP_AWAKE_GUARD_S`
+before a capture. The reads of one gap become one event.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 from drivers.camera import Camera, CameraSettings, Frame
@@ -16,6 +22,9 @@ from drivers.errors import CameraDisconnectedError, CameraError
 from labctl.clock import Clock
 from labctl.engine._halt import Halt
 from labctl.engine._interfaces import EngineOptions
+
+KEEP_AWAKE_GUARD_S = 5.0
+"""No keep-awake read this close before a capture, s (the read must not delay it)."""
 
 
 class CameraPolicy:
@@ -38,6 +47,11 @@ class CameraPolicy:
         self.settings = CameraSettings()
         self._lost = False
         self._lost_at_s = 0.0
+        self._last_used_s = clock.now_s()
+        """When the camera last answered a capture or a keep-awake read, clock s."""
+        self._idle_since_s = self._last_used_s
+        self._awake_reads = 0
+        self._awake_said = ""
 
     def connect(self, settings: CameraSettings) -> None:
         """Open the session and apply ``settings`` (kept for reconnects)."""
@@ -47,9 +61,11 @@ class CameraPolicy:
             self.camera.configure(settings)
         finally:
             self.record_camera_events()
+        self._last_used_s = self._idle_since_s = self.clock.now_s()
 
     def capture(self) -> Frame:
         """One capture; a camera that went away is reconnected (and configured) first."""
+        self.report_keep_awake()
         try:
             if self._lost:
                 self.camera.connect()
@@ -59,11 +75,10 @@ class CameraPolicy:
             try:
                 return self.camera.capture()
             except CameraDisconnectedError:
-                if not self._lost:
-                    self._lost = True
-                    self._lost_at_s = self.clock.now_s()
+                self._mark_lost()
                 raise
         finally:
+            self._last_used_s = self._idle_since_s = self.clock.now_s()
             self.record_camera_events()
 
     def record_camera_events(self) -> None:
@@ -71,6 +86,49 @@ class CameraPolicy:
         workers …) into the run file's events, one event each."""
         for e in self.camera.pop_events():
             self._event(f"camera {e.kind}: {e.message}")
+
+    def _mark_lost(self) -> None:
+        if not self._lost:
+            self._lost = True
+            self._lost_at_s = self.clock.now_s()
+
+    def idle_until(self, t_target_s: float, tick_s: float = math.inf) -> None:
+        """Wait on the clock until ``t_target_s`` (interrupts served), keeping the camera
+        session awake on the way."""
+        interval_s = self.options.keep_awake_s
+        while True:
+            due_s = self._last_used_s + interval_s
+            if self._lost or due_s > t_target_s - KEEP_AWAKE_GUARD_S:
+                self.halt.sleep_until(t_target_s, tick_s)
+                return
+            self.halt.sleep_until(due_s, tick_s)
+            self._keep_awake()
+
+    def _keep_awake(self) -> None:
+        try:
+            said = self.camera.keep_awake()
+        except CameraError as exc:
+            self._event(f"camera keep-awake read failed: {type(exc).__name__}: {exc}")
+            if isinstance(exc, CameraDisconnectedError):
+                self._mark_lost()  # reconnected before the next capture
+        else:
+            self._awake_reads += 1
+            self._awake_said = said
+        finally:
+            self.record_camera_events()
+        self._last_used_s = self.clock.now_s()
+
+    def report_keep_awake(self) -> None:
+        """The event of the keep-awake reads since the last capture (if there were any)."""
+        if self._awake_reads == 0:
+            return
+        idle_s = self.clock.now_s() - self._idle_since_s
+        self._event(
+            f"camera kept awake: {self._awake_reads} read{'s' * (self._awake_reads > 1)} every "
+            f"{self.options.keep_awake_s:g} s over {idle_s:.0f} s without a capture "
+            f"(last: {self._awake_said})"
+        )
+        self._awake_reads = 0
 
     def failed(self, what: str, exc: CameraError, failures: int) -> int:
         """Log a failed capture; return the failures in a row, or raise ``exc`` when the

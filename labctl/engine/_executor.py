@@ -162,6 +162,7 @@ class Engine:
         self.reporter.step(step.avalanche, step.name, planned.duration_s, planned.detail)
         started_s = self.clock.now_s()
         self._run_step(step)
+        self.camera_policy.report_keep_awake()
         self._event(
             f"done in {self.clock.now_s() - started_s:.3f} s (planned {planned.duration_s:.3f} s)"
         )
@@ -237,7 +238,7 @@ class Engine:
                     formed_at = now - t_start
                     self.reporter.note(f"pile formed after {formed_at:.0f} s")
                     self._event(f"pile formed after {formed_at:.1f} s")
-            self.halt_control.sleep_until(min(t_end, next_watch), self.options.sediment_tick_s)
+            self.camera_policy.idle_until(min(t_end, next_watch), self.options.sediment_tick_s)
         self.reporter.progress(1.0, f"{step.duration_s:.0f} s")
         if watch is not None and formed_at is None:
             self._event("pile not seen formed while waiting")

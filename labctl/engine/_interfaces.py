@@ -148,6 +148,9 @@ class EngineOptions:
     ``max_consecutive_capture_failures`` reconnect attempts) before the run fails."""
     capture_retry_wait_s: float = 1.0
     """Clock seconds between attempts at a frame outside the record schedule (zero, watch)."""
+    keep_awake_s: float = 60.0
+    """Longest the camera stays idle in a wait, clock s: then a cheap read keeps its session
+    awake (the lab's ``camera.keep_awake_s``)."""
 
 
 @dataclass

@@ -145,7 +145,7 @@ class RecordPipeline:
                 break
             if self._worker_error is not None:
                 break
-            self.halt.sleep_until(tilt_end_s + t_rel)
+            self.camera.idle_until(tilt_end_s + t_rel)
             try:
                 frame = self.camera.capture()
             except CameraError as exc:
