@@ -154,6 +154,15 @@ class Plan:
         return sum(s.captures for s in self.steps)
 
     @property
+    def record_frame_times_s(self) -> tuple[float, ...]:
+        """When the captures of a record are taken, s after its tilt (every record of a
+        series has the same schedule); empty without a record."""
+        for s in self.steps:
+            if isinstance(s.step, Record):
+                return s.frame_times_s
+        return ()
+
+    @property
     def disk_bytes(self) -> int:
         """Estimated size of the run file, bytes (frames plus 1 % for series and metadata)."""
         return int(self.captures * self.frame_bytes * 1.01) + 1_000_000

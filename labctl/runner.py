@@ -60,7 +60,7 @@ from labctl.notify import send as send_notice
 from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
 from labctl.progress import ProgressPublisher
-from labctl.protocol import LoadedProtocol, Protocol, capture_times_s
+from labctl.protocol import LoadedProtocol, Protocol
 from labctl.report import ShowsTiming
 from labctl.rig import Rig, build_rig
 
@@ -394,7 +394,9 @@ def _run_on_rig(
             plan = make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req))
             publisher = _publisher(req, rig, writer, run_id, start, plan)
             publisher.start()
-            recorder = StoreRecorder(writer, rig.clock.now_s, publisher, capture_times_s(p.record))
+            recorder = StoreRecorder(
+                writer, rig.clock.now_s, publisher, np.asarray(plan.record_frame_times_s)
+            )
             reporter = PublishingReporter(reporter, publisher)
             engine = Engine(
                 req.protocol,
