@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +19,7 @@ from labctl.clock import VirtualClock
 from labctl.engine import Engine, EngineOptions
 from labctl.lab import load_lab
 from labctl.plan import RigTiming, make_plan, plan_steps, record_frame_times_s
-from labctl.protocol import load_protocol
+from labctl.protocol import load_protocol, pile_model
 from labctl.steps import Finish, MakeReady, Step, Stir, build_steps, remaining_steps
 from labctl.store import open_run
 from tests.test_engine import FakeCamera, FakeMeter, FakeStage, ListRecorder, StepLog
@@ -152,8 +153,9 @@ def test_a_schedule_faster_than_the_camera_is_planned_as_the_camera_takes_it() -
     before = rig_plan("record.schedule=log", "record.min_interval_s=0.5")  # the old schedule
     row = record_row(before)
     assert row["frame_times_s"][:4] == pytest.approx([0.2, 1.7, 3.2, 4.7])  # not 0.5 s apart
-    assert row["fast_regime_s"] == pytest.approx(8.4, abs=0.5)
-    assert row["fast_regime_frames"] == 6
+    fast_s = fast_phase_s(15.0)
+    assert row["fast_regime_s"] == pytest.approx(fast_s)
+    assert row["fast_regime_frames"] == camera_frames_within(fast_s)
     slow = [w for w in before["warnings"] if "closer together than the camera's 1.5 s" in w]
     assert len(slow) == 1 and "record.min_interval_s = 0.5 s" in slow[0]
 
@@ -162,7 +164,8 @@ def test_the_shipped_schedule_is_as_dense_as_the_camera_and_warns_of_the_sample_
     after = rig_plan()
     row = record_row(after)
     times = np.asarray(row["frame_times_s"])
-    assert row["fast_regime_frames"] == 6 and times.size == 400
+    assert row["fast_regime_frames"] == camera_frames_within(fast_phase_s(15.0))
+    assert times.size == 400
     assert np.diff(times).min() >= 1.5 - 1e-9
     assert row["duration_s"] == pytest.approx(48 * 3600 + 1.5)
     (warning,) = after["warnings"]  # 48 h of record, samples live 36 h by default
@@ -174,15 +177,32 @@ def test_the_shipped_schedule_is_as_dense_as_the_camera_and_warns_of_the_sample_
 
 def test_too_few_frames_in_the_fast_regime() -> None:
     lifetime = "sample.lifetime_s=200000"
-    late_start = rig_plan(lifetime, "record.first_s=5")
-    assert record_row(late_start)["fast_regime_frames"] == 3
+    # A small tilt above θ_c: a short fast regime (θ_c is 8° in water).
+    theta = next(th for th in np.arange(8.05, 15.0, 0.05) if 4 < fast_phase_s(th) < 7)
+    fast_s = fast_phase_s(theta)
+    tilt = f"tilt.theta_start_deg={theta:.2f}"
+    late_start = rig_plan(lifetime, tilt, "record.first_s=2.5")
+    n = camera_frames_within(fast_s, first_s=2.5)
+    assert record_row(late_start)["fast_regime_frames"] == n < 5
     (warning,) = late_start["warnings"]
-    assert "3 frames in the fast regime" in warning and "allows 3 at most" in warning
-    sparse = rig_plan(lifetime, "record.min_interval_s=3")
+    assert f"{n} frames in the fast regime" in warning and f"allows {n} at most" in warning
+    sparse = rig_plan(lifetime, "record.min_interval_s=30")
     (warning,) = sparse["warnings"]
-    assert "3 frames in the fast regime" in warning and "it would get 6" in warning
+    best = camera_frames_within(fast_phase_s(15.0))
+    assert "2 frames in the fast regime" in warning and f"it would get {best}" in warning
     below = rig_plan(lifetime, "tilt.theta_start_deg=6")  # below θ_c: no fast regime
     assert record_row(below)["fast_regime_s"] == 0 and below["warnings"] == []
+
+
+def fast_phase_s(theta_deg: float) -> float:
+    """θ_start → θ_c of the shipped batch, s, from the physics module."""
+    model = pile_model(load_protocol(PROTOCOL).protocol)
+    return model.fast_phase_duration_s(math.radians(theta_deg))
+
+
+def camera_frames_within(duration_s: float, first_s: float = 0.2, cycle_s: float = 1.5) -> int:
+    """Captures a camera of ``cycle_s`` starts in [first_s, duration_s) back to back."""
+    return sum(1 for k in range(10_000) if first_s + k * cycle_s < duration_s)
 
 
 def test_a_record_that_cannot_fit_the_camera_is_a_warning() -> None:
