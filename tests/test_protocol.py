@@ -199,7 +199,10 @@ def test_dense_then_log_is_increasing_bounded_and_never_denser_than_the_gap(
     assert t.size == frames and t[0] == pytest.approx(first)
     assert np.all(np.diff(t) > 0)
     assert np.all(np.diff(t) >= gap * (1 - 1e-9))
-    assert t[-1] == pytest.approx(duration)  # frames · gap ≤ 1500 s < any duration drawn
+    if gap * (frames - 1) <= duration - first:
+        assert t[-1] == pytest.approx(duration)
+    else:  # they cannot fit: every gap apart, past the duration (the plan warns)
+        assert np.allclose(np.diff(t), gap) and t[-1] > duration
 
 
 @settings(max_examples=50, deadline=None)
