@@ -46,16 +46,10 @@ def bench_lab(tmp_path: Path, port: str) -> Path:
     return lab
 
 
-def labctl(*args: str, env_lock_dir: Path) -> subprocess.CompletedProcess[str]:
-    import os
-
-    env = {**os.environ, "LABCTL_LOCK_DIR": str(env_lock_dir)}
+def labctl(*args: str) -> subprocess.CompletedProcess[str]:
+    """``labctl ARGS`` in a process of its own (locks in the suite's lock folder)."""
     return subprocess.run(
-        [sys.executable, "-m", "labctl", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
+        [sys.executable, "-m", "labctl", *args], capture_output=True, text=True, timeout=60
     )
 
 
@@ -80,14 +74,14 @@ def test_stage_info_and_stop_on_an_unreferenced_controller_send_only_queries(
 ) -> None:
     with C867Emulator(WallClock(), config=C867Config(reference_duration_s=0.2)) as em:
         lab = bench_lab(tmp_path, em.start_pty())
-        info = labctl("stage", "info", "--lab", str(lab), env_lock_dir=tmp_path)
+        info = labctl("stage", "info", "--lab", str(lab))
         assert info.returncode == 0, info.stderr
         assert "referenced             False" in info.stdout
         assert "servo_on               False" in info.stdout
         sent = mnemonics(em.received())
         assert sent and all(m.endswith("?") or m == "#5" for m in sent), sent
         mark = em.log_mark()
-        stop = labctl("stage", "stop", "--lab", str(lab), env_lock_dir=tmp_path)
+        stop = labctl("stage", "stop", "--lab", str(lab))
         assert stop.returncode == 0, stop.stderr
         assert "stopped at 0.0000 deg" in stop.stdout
         sent = mnemonics(em.received(mark))
@@ -95,7 +89,7 @@ def test_stage_info_and_stop_on_an_unreferenced_controller_send_only_queries(
         assert not any(m in STATE_CHANGING for m in sent)
         assert not em.controller.servo_on and not em.controller.referenced
         # The positive control: stage reference does reference, over the same wire.
-        ref = labctl("stage", "reference", "--lab", str(lab), env_lock_dir=tmp_path)
+        ref = labctl("stage", "reference", "--lab", str(lab))
         assert ref.returncode == 0, ref.stderr
         assert "axis not referenced: running the reference move (FRF)" in ref.stdout
         assert em.controller.referenced and em.controller.servo_on
@@ -149,3 +143,24 @@ def test_a_run_whose_connect_failed_twice_references_once_and_says_so_first(
     first_move = next(i for i, e in enumerate(events) if e.startswith("stage ") and "->" in e)
     assert said < ready < first_move
     assert "servo switched on, reference move (FRF) run" in events[ready]
+
+
+def test_a_stop_asked_for_while_a_run_announces_the_reference_move_prevents_it() -> None:
+    from test_engine import make
+
+    from labctl.engine import Interrupted
+
+    eng, _, _, stage, _, _, _, rep = make(["record.frames=5"])
+    notes: list[str] = []
+
+    def note(text: str) -> None:  # the operator hits Ctrl-C as the notice appears
+        notes.append(text)
+        eng.interrupt("SIGINT")
+
+    rep.note = note
+    with pytest.raises(Interrupted):
+        eng.run()
+    assert eng.wait_halted(5.0)
+    assert notes and "running the reference move" in notes[0]
+    kinds = [kind for _, kind, _ in stage.log]
+    assert "reference" not in kinds and "move" not in kinds and "stop" in kinds

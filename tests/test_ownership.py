@@ -58,6 +58,10 @@ def labctl(*args: str) -> list[str]:
     return [sys.executable, "-m", "labctl", *args]
 
 
+def run_labctl(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(labctl(*args), capture_output=True, text=True, timeout=30, env=env)
+
+
 def env_with(lock_dir: Path) -> dict[str, str]:
     return {**os.environ, ownership.LOCK_DIR_ENV: str(lock_dir)}
 
@@ -153,13 +157,7 @@ def test_second_process_is_refused_and_stage_stop_halts_the_owner(
     try:
         assert emulator.wait_for(lambda log: any(e.text == "MOV 1 900" for e in log), 30.0)
         mark = emulator.log_mark()
-        info = subprocess.run(
-            labctl("stage", "info", "--lab", lab),
-            capture_output=True,
-            text=True,
-            timeout=30,
-            env=env,
-        )
+        info = run_labctl(env, "stage", "info", "--lab", lab)
         during = set(emulator.received(mark))
         assert info.returncode == ownership.EXIT_IN_USE
         assert info.stderr.splitlines() == [
@@ -170,13 +168,7 @@ def test_second_process_is_refused_and_stage_stop_halts_the_owner(
         assert owner.poll() is None and emulator.controller.velocity_deg_s == 30.0
         moving_at = emulator.controller.execute("POS? 1")
         assert moving_at is not None
-        stop = subprocess.run(
-            labctl("stage", "stop", "--lab", lab),
-            capture_output=True,
-            text=True,
-            timeout=30,
-            env=env,
-        )
+        stop = run_labctl(env, "stage", "stop", "--lab", lab)
         assert stop.returncode == 0, stop.stderr
         out, err = owner.communicate(timeout=30)
     finally:
@@ -203,13 +195,7 @@ def test_second_process_is_refused_and_stage_stop_halts_the_owner(
     assert emulator.controller.servo_on and emulator.controller.referenced
     # No owner any more: stage stop sends the stop itself.
     mark = emulator.log_mark()
-    again = subprocess.run(
-        labctl("stage", "stop", "--lab", lab),
-        capture_output=True,
-        text=True,
-        timeout=30,
-        env=env,
-    )
+    again = run_labctl(env, "stage", "stop", "--lab", lab)
     assert again.returncode == 0, again.stderr
     assert again.stdout.strip() == f"stopped at {stopped_deg:.4f} deg"
     assert "HLT 1" in emulator.received(mark)

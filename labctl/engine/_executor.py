@@ -189,9 +189,11 @@ class Engine:
         self.recorder.event(self.clock.now_s(), self.step_name, message)
 
     def _announce(self, message: str) -> None:
-        """Tell the operator and the run file (before the stage turns by itself)."""
+        """Tell the operator and the run file before the stage turns by itself; a stop
+        asked for meanwhile ends the run here, before the reference move goes out."""
         self.reporter.note(message)
         self._event(message)
+        self.halt_control.checkpoint()
 
     def _make_ready(self) -> None:
         self.stage.connect()
