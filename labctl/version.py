@@ -9,8 +9,6 @@ run from a checkout records exactly the code that ran.
 
 from __future__ import annotations
 
-import importlib.metadata
-import subprocess
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +38,8 @@ def package_version() -> str:
             return str(data["project"]["version"])
         except (OSError, KeyError, tomllib.TOMLDecodeError):
             pass
+    import importlib.metadata  # only for installed copies (about 40 ms to import)
+
     try:
         return importlib.metadata.version(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
@@ -58,6 +58,8 @@ class SourceRevision:
 
 
 def _git(root: Path, *args: str) -> str | None:
+    import subprocess
+
     try:
         done = subprocess.run(
             ["git", "-C", str(root), *args],

@@ -89,14 +89,16 @@ def test_version_has_one_source_the_pyproject(capsys: pytest.CaptureFixture[str]
 def test_version_of_an_installed_copy_comes_from_its_metadata(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    import importlib.metadata
+
     monkeypatch.setattr(version, "checkout_root", lambda: None)
-    monkeypatch.setattr(version.importlib.metadata, "version", lambda name: "7.8.9")
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "7.8.9")
     assert version.package_version() == "7.8.9"
 
     def missing(name: str) -> str:
-        raise version.importlib.metadata.PackageNotFoundError(name)
+        raise importlib.metadata.PackageNotFoundError(name)
 
-    monkeypatch.setattr(version.importlib.metadata, "version", missing)
+    monkeypatch.setattr(importlib.metadata, "version", missing)
     assert version.package_version() == version.UNKNOWN_VERSION
 
 
