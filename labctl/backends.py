@@ -74,6 +74,9 @@ class Context:
     clock: Clock
     bench: Bench | None = None
     through_drivers: bool = False
+    powered: bool = False
+    """Simulated and emulated controllers come up as a controller that stayed powered:
+    servo on and referenced (a rig rebuilt to continue an interrupted run)."""
 
     def require_bench(self) -> Bench:
         """The bench; a simulated backend on a rig without one is a programming error."""
@@ -165,6 +168,8 @@ def _sim_stage(ctx: Context) -> Built[Stage]:
     stage = SimStage.from_section(
         ctx.lab.stage, ctx.lab.sim, ctx.require_bench().axis, _c867_faults(ctx.lab)
     )
+    if ctx.powered:
+        stage.model.power_up(servo=True, referenced=True)
     return Built(stage, [stage.close], faults_injected=stage.faults_injected)
 
 
@@ -184,6 +189,8 @@ def _emulated_c867(ctx: Context) -> Built[Stage]:
     emulator = C867Emulator.from_section(
         ctx.lab.sim, ctx.require_bench().axis, _c867_faults(ctx.lab)
     )
+    if ctx.powered:
+        emulator.controller.power_up(servo=True, referenced=True)
     try:
         if ctx.lab.stage.emulator_link == "tcp" and not ctx.through_drivers:
             tcp_port = emulator.start_tcp(0)

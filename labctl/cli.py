@@ -455,6 +455,18 @@ def cmd_recover(args: argparse.Namespace, out: TextIO) -> int:
     return recover(Path(args.run), lab, out)
 
 
+# -- resume --------------------------------------------------------------------------------
+
+
+def cmd_resume(args: argparse.Namespace, out: TextIO) -> int:
+    from pathlib import Path
+
+    from labctl.report import TerminalReporter
+    from labctl.resume import resume
+
+    return resume(Path(args.run), args.lab, TerminalReporter(out), out)
+
+
 # -- serve ---------------------------------------------------------------------------------
 
 
@@ -589,6 +601,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--lab", metavar="LAB", help="send the interrupted notice as LAB's [notify] says"
     )
     p.set_defaults(handler=cmd_recover)
+
+    p = sub.add_parser("resume", help="continue an interrupted run into the same file")
+    p.add_argument("run", metavar="RUN.h5")
+    p.add_argument("--lab", metavar="LAB", help="lab file (default: the one the run used)")
+    p.set_defaults(handler=cmd_resume)
 
     p = sub.add_parser("serve", help="a live web page and JSON API of the runs in folders")
     p.add_argument("dirs", nargs="*", metavar="DIR", help="folders of run files (runs)")

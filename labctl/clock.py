@@ -87,3 +87,10 @@ class ScaledClock:
     def sleep_s(self, duration_s: float) -> None:
         if duration_s > 0:
             time.sleep(duration_s / self.factor)
+
+    def advance_s(self, duration_s: float) -> None:
+        """Jump forward by ``duration_s`` clock seconds (a simulated rig rebuilt to continue
+        an interrupted run); negative values are refused."""
+        if duration_s < 0:
+            raise ValueError(f"time cannot go backwards (advance by {duration_s} s)")
+        self._start_s += duration_s

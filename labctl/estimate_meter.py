@@ -55,6 +55,12 @@ class EstimateMeter:
             extra={"tracker": json.dumps(self.last_calibration)},
         )
 
+    def restore(self, calibration: dict[str, Any]) -> None:
+        """Measure as after the zero frame that produced ``calibration`` (the tracker's
+        export, kept beside the run's journal): a resumed run goes on with it."""
+        self.tracker = DrumTracker.from_calibration(calibration, max_drums=self.n_drums)
+        self.last_calibration = dict(calibration)
+
     def measure(self, frame: Frame, stage_angle_deg: float) -> DrumReading:
         """θ of every drum in ``frame`` (NaN and "missing" where the tracker has nothing)."""
         est = self.tracker.measure(frame, stage_angle_deg)

@@ -61,6 +61,13 @@ SNAPSHOT_MIN_INTERVAL_S = 2.0
 LIVE_STATUSES = ("running", "stalled")
 
 
+def calibration_name(avalanche: int) -> str:
+    """The side-folder file holding the θ estimation's calibration of an avalanche (drum
+    positions, camera roll as the tracker learnt them on the zero frame; JSON), which a
+    resumed run measures with."""
+    return f"calibration-av{avalanche:02d}.json"
+
+
 def utc_iso(when: dt.datetime) -> str:
     """UTC ISO 8601 with offset, millisecond resolution."""
     return when.astimezone(dt.UTC).isoformat(timespec="milliseconds")

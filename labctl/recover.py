@@ -24,6 +24,8 @@ from labctl.store import RunFileError, mark_interrupted, run_dir_path
 def writer_alive_problem(run_file: Path) -> str | None:
     """A one-line refusal if the process that wrote ``run_file`` still runs, else None."""
     progress = read_progress(run_dir_path(run_file)) or {}
+    if progress.get("status", "running") != "running":
+        return None  # the writer closed the run: whatever that process does now is not it
     pid, host = progress.get("pid"), progress.get("host")
     if process_alive(pid, progress.get("pid_start"), host):
         return (

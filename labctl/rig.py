@@ -104,14 +104,26 @@ def _kind(lab: Lab, through_drivers: bool) -> RigKind:
     return "emulated-c867" if lab.stage.backend == "c867-emulator" else "sim"
 
 
-def _clock(kind: RigKind, time_scale: float) -> Clock:
+@dataclass(frozen=True)
+class SimHistory:
+    """What a simulated rig replays to continue an interrupted run: its clock starts at
+    ``start_s``, its axis makes the run's ``moves`` (``(t0_s, start_deg, target_deg,
+    speed_deg_s)``) again, so the drum world evolves as it did, and the clock then jumps
+    to ``resume_s``; the controller comes back powered (servo on, referenced)."""
+
+    start_s: float
+    resume_s: float
+    moves: tuple[tuple[float, float, float, float], ...]
+
+
+def _clock(kind: RigKind, time_scale: float, start_s: float = 0.0) -> Clock:
     if kind == "real":
         return WallClock()
     if kind == "sim":
-        return VirtualClock()
+        return VirtualClock(start_s)
     if not math.isfinite(time_scale) or time_scale <= 0:
         raise UserError(f"--time-scale must be > 0, got {time_scale}")
-    return ScaledClock(time_scale)
+    return ScaledClock(time_scale, start_s)
 
 
 def build_rig(
@@ -121,12 +133,19 @@ def build_rig(
     seed: int = 0,
     through_drivers: bool = False,
     time_scale: float = 100.0,
+    history: SimHistory | None = None,
 ) -> Rig:
-    """The devices for a run of ``p`` on ``lab`` (not yet connected)."""
+    """The devices for a run of ``p`` on ``lab`` (not yet connected); with ``history``, a
+    simulated rig rebuilt where an interrupted run left it (see :class:`SimHistory`)."""
     kind = _kind(lab, through_drivers)
-    clock = _clock(kind, time_scale)
+    clock = _clock(kind, time_scale, history.start_s if history is not None else 0.0)
     bench = simulated_bench(p, lab, clock, seed) if kind != "real" else None
-    ctx = Context(lab, clock, bench, through_drivers)
+    if history is not None and bench is not None:
+        bench.axis.replay(history.moves)
+        if isinstance(clock, VirtualClock | ScaledClock):
+            clock.advance_s(max(0.0, history.resume_s - clock.now_s()))
+    powered = history is not None and bench is not None
+    ctx = Context(lab, clock, bench, through_drivers, powered)
     stage = STAGES["c867-emulator" if through_drivers else lab.stage.backend](ctx)
     try:
         camera = CAMERAS["vcamera" if through_drivers else lab.camera.backend](ctx)

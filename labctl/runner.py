@@ -50,6 +50,7 @@ from labctl.engine import (
     EngineOptions,
     FloatArray,
     Interrupted,
+    Rejoin,
     Reporter,
     ThetaMeter,
 )
@@ -59,7 +60,7 @@ from labctl.notify import Notice
 from labctl.notify import send as send_notice
 from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
-from labctl.progress import ProgressPublisher
+from labctl.progress import ProgressPublisher, calibration_name, write_atomic
 from labctl.protocol import LoadedProtocol, Protocol
 from labctl.report import ShowsTiming
 from labctl.rig import Rig, build_rig
@@ -94,6 +95,22 @@ class RunRequest:
 
 
 @dataclass(frozen=True)
+class ResumeSpec:
+    """How :func:`_run_on_rig` continues an interrupted run (see :mod:`labctl.resume`)."""
+
+    path: Path
+    continue_avalanche: bool
+    """True when the last avalanche's record goes on; False when the next step starts."""
+    avalanche: int
+    plan: Plan
+    """The remaining steps."""
+    rejoin: Rejoin
+    tracker_calibration: dict[str, Any] | None
+    log_prefix: str
+    """Names the device logs of this resumed part (the original run's stay as they are)."""
+
+
+@dataclass(frozen=True)
 class RunEnd:
     """How a run ended, for callers that report it (``labctl run --json``)."""
 
@@ -118,11 +135,13 @@ class StoreRecorder:
         clock_now: Callable[[], float],
         publisher: ProgressPublisher,
         schedule_s: FloatArray,
+        avalanche: int = 0,
     ) -> None:
         self.writer = writer
         self._now = clock_now
         self._lock = threading.Lock()
-        self._avalanche = 0
+        self._avalanche = avalanche
+        """The open avalanche (a resumed run continues one)."""
         self.publisher = publisher
         self._schedule_s = schedule_s
         self.progress_path = publisher.path
@@ -135,6 +154,12 @@ class StoreRecorder:
             self._avalanche = self.writer.begin_avalanche(
                 theta_start_deg, start_time_utc, geometry, calibration.roll_deg
             )
+        tracker = calibration.extra.get("tracker")
+        if isinstance(tracker, str):  # what a resumed run needs to measure as this one did
+            with contextlib.suppress(OSError):
+                write_atomic(
+                    Path(self.writer.run_dir) / calibration_name(self._avalanche), tracker.encode()
+                )
 
     def record(
         self,
@@ -363,6 +388,7 @@ def _run_on_rig(
     meter_factory: MeterFactory | None,
     on_end: Callable[[RunEnd], None] | None = None,
     stage_claim: Claim | None = None,
+    resume: ResumeSpec | None = None,
 ) -> int:
     from labctl.estimate_meter import EstimateMeter
     from labctl.plan import RigTiming, make_plan
@@ -378,24 +404,36 @@ def _run_on_rig(
     status: RunStatus = "failed"
     reason, code = "", 1
     halted = False
+    device_fault = False
     with signals.installed():
         try:
             # Connect first: the run file records the identities the devices report.
             _connect_devices(rig)
-            writer = RunWriter(
-                run_id,
-                req.out_dir,
-                req.protocol.text,
-                _provenance(req, rig),
-                p.drum.count,
-                expected_bytes=expected_bytes,
-            )
+            if resume is None:
+                writer = RunWriter(
+                    run_id,
+                    req.out_dir,
+                    req.protocol.text,
+                    _provenance(req, rig),
+                    p.drum.count,
+                    expected_bytes=expected_bytes,
+                )
+            else:
+                writer = RunWriter.reopen(resume.path, continue_avalanche=resume.continue_avalanche)
             meter = (meter_factory or EstimateMeter)(p, rig)
-            plan = make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req))
-            publisher = _publisher(req, rig, writer, run_id, start, plan)
+            full_plan = make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req))
+            plan = full_plan if resume is None else resume.plan
+            calibration = resume.tracker_calibration if resume is not None else None
+            if calibration is not None and isinstance(meter, EstimateMeter):
+                meter.restore(calibration)
+            publisher = _publisher(req, rig, writer, run_id, start, plan, full_plan)
             publisher.start()
             recorder = StoreRecorder(
-                writer, rig.clock.now_s, publisher, np.asarray(plan.record_frame_times_s)
+                writer,
+                rig.clock.now_s,
+                publisher,
+                np.asarray(full_plan.record_frame_times_s),
+                avalanche=resume.avalanche if resume is not None else 0,
             )
             reporter = PublishingReporter(reporter, publisher)
             engine = Engine(
@@ -410,6 +448,7 @@ def _run_on_rig(
                 wall_start_utc=start,
                 truth=rig.truth,
                 plan=plan,
+                rejoin=resume.rejoin if resume is not None else None,
             )
             signals.engine = engine
             outcome = engine.run()
@@ -425,6 +464,7 @@ def _run_on_rig(
             status = "failed"
             reason = f"{type(exc).__name__} during {step}: {exc}"
             code = 1
+            device_fault = isinstance(exc, DeviceError) and not isinstance(exc, STAGE_REFUSALS)
             if not isinstance(exc, DeviceError | RunFileError | UserError):
                 _write_crash(req.out_dir / run_id, exc)
         finally:
@@ -454,7 +494,9 @@ def _run_on_rig(
             for problem in send_notice(req.lab.lab.notify, notice):
                 print(f"labctl run: {problem}", file=sys.stderr)
             rig.close()
-            _write_device_logs(rig, req.out_dir / run_id)
+            _write_device_logs(
+                rig, req.out_dir / run_id, resume.log_prefix if resume is not None else ""
+            )
     path = req.out_dir / f"{run_id}.h5"
     if status == "completed":
         print(f"run completed: {path}", file=out)
@@ -462,6 +504,12 @@ def _run_on_rig(
         stage = "stage halted" if halted else "stage stop FAILED: check the stage"
         where = f"; run file {path}" if path.exists() else ""
         print(f"labctl run: {status}: {_one_line(reason)}; {stage}{where}", file=sys.stderr)
+        if device_fault and path.exists() and writer is not None and writer.committed_frames:
+            print(
+                "labctl run: the device fault outlived its retries; once the device is back, "
+                f"continue the record with: labctl resume {path} --lab {req.lab.source}",
+                file=sys.stderr,
+            )
     if on_end is not None:
         on_end(RunEnd(path, status, reason, code))
     return code
@@ -478,7 +526,13 @@ def _record_camera(writer: RunWriter, rig: Rig) -> None:
 
 
 def _publisher(
-    req: RunRequest, rig: Rig, writer: RunWriter, run_id: str, start: dt.datetime, plan: Plan
+    req: RunRequest,
+    rig: Rig,
+    writer: RunWriter,
+    run_id: str,
+    start: dt.datetime,
+    plan: Plan,
+    full_plan: Plan,
 ) -> ProgressPublisher:
     """The progress file of this run: the plan's steps give the ETA; run times are on the
     rig's clock counted from the wall time the run began."""
@@ -493,7 +547,7 @@ def _publisher(
         Path(writer.run_dir),
         run_id,
         heartbeat_s=req.lab.lab.monitor.heartbeat_s,
-        frames_total=sum(s.captures for s in plan.steps if s.name == "record"),
+        frames_total=sum(s.captures for s in full_plan.steps if s.name == "record"),
         n_avalanches=len(p.tilt.angles_deg),
         planned_steps=[(s.avalanche, s.name, s.duration_s) for s in plan.steps],
         run_now=run_now,
@@ -584,13 +638,14 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
-def _write_device_logs(rig: Rig, side_dir: Path) -> None:
-    """Write what the simulated devices logged into the run's side folder (if it exists)."""
+def _write_device_logs(rig: Rig, side_dir: Path, prefix: str = "") -> None:
+    """Write what the simulated devices logged into the run's side folder (if it exists),
+    each file named with ``prefix`` (a resumed run keeps the original run's logs)."""
     if not side_dir.is_dir():
         return
     for name, produce in rig.logs.items():
         with contextlib.suppress(OSError):
-            (side_dir / name).write_text(produce())
+            (side_dir / f"{prefix}{name}").write_text(produce())
 
 
 def _write_crash(side_dir: Path, exc: BaseException) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from labctl.clock import Clock
@@ -176,6 +177,23 @@ class AxisKinematics:
             )
             self._segments.append(seg)
             return seg
+
+    def replay(self, moves: Sequence[tuple[float, float, float, float]]) -> None:
+        """Rebuild the history of an axis from ``(t0_s, start_deg, target_deg, speed_deg_s)``
+        moves in time order (a simulated rig continuing an interrupted run: the world then
+        evolves exactly as it did under the original moves). The axis must not have moved
+        yet; every move must start after the axis was created."""
+        with self._lock:
+            if len(self._segments) != 1:
+                raise ValueError("replay needs an axis that has not moved")
+            t_last = self._segments[0].t0_s
+            for t0, start, target, speed in moves:
+                if t0 < t_last:
+                    raise ValueError(f"replayed move at {t0} s is before {t_last} s")
+                self._segments.append(
+                    MotionSegment(t0, start, target, speed, self.accel_deg_s2, self.decel_deg_s2)
+                )
+                t_last = t0
 
     def set_position(self, position_deg: float) -> None:
         """Redefine the current position without motion (GCS ``POS`` / referencing)."""

@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.camera import Camera, CameraSettings, Frame
+from drivers.errors import NotReferencedError, StageError
 from drivers.stage import Stage
 from labctl.clock import Clock
 from labctl.engine._camera import CameraPolicy
@@ -18,6 +19,7 @@ from labctl.engine._interfaces import (
     EngineOptions,
     FloatArray,
     Recorder,
+    Rejoin,
     Reporter,
     RunOutcome,
     ThetaMeter,
@@ -63,6 +65,7 @@ class Engine:
         wall_start_utc: dt.datetime | None = None,
         truth: Callable[[Frame], FloatArray | None] | None = None,
         plan: Plan | None = None,
+        rejoin: Rejoin | None = None,
     ) -> None:
         self.loaded = loaded
         self.p = loaded.protocol
@@ -78,6 +81,8 @@ class Engine:
             if plan is not None
             else plan_steps(build_steps(self.p), RigTiming(stage.motion, 0.0, 0.0))
         )
+        self.rejoin = rejoin
+        """Set when the run continues an interrupted one: taken up first, see :class:`Rejoin`."""
         self.step_name = "start"
         self.avalanche = 0
         self._t0_clock = clock.now_s()
@@ -147,6 +152,8 @@ class Engine:
     def run(self) -> RunOutcome:
         """Execute every planned step; exceptions propagate after the stage was halted."""
         try:
+            if self.rejoin is not None:
+                self._rejoin(self.rejoin)
             for planned in self.planned:
                 self._execute(planned)
         except BaseException:
@@ -195,19 +202,49 @@ class Engine:
         self._event(message)
         self.halt_control.checkpoint()
 
+    def _camera_settings(self) -> CameraSettings:
+        cam = self.p.camera
+        return CameraSettings(
+            iso=cam.iso,
+            shutter_s=cam.shutter_s,
+            f_number=cam.f_number,
+            image_quality=cam.image_quality,
+        )
+
+    def _rejoin(self, r: Rejoin) -> None:
+        """Take an interrupted run up again: read the stage, move and reference nothing."""
+        self.step_name = "resume"
+        self.avalanche = r.avalanche
+        self.reporter.step(r.avalanche, "resume", 0.0, "no reference move, no motion")
+        self.stage.connect()  # only reads
+        if not (self.stage.servo_on() and self.stage.is_referenced()):
+            raise NotReferencedError(
+                "the stage is not in closed loop and referenced; resuming would need a "
+                "reference move, which would turn the sample"
+            )
+        position = self.stage_policy.position_deg()
+        if abs(position - r.position_deg) > r.tolerance_deg:
+            raise StageError(
+                f"the stage is at {position:.4f} deg, the run file left it at "
+                f"{r.position_deg:.4f} deg (more than {r.tolerance_deg:g} deg apart)"
+            )
+        self.halt_control.checkpoint()
+        self.camera_policy.connect(self._camera_settings())
+        self._origin_deg = r.origin_deg
+        self.stage_policy.last_deg = position
+        self._calibration = r.calibration
+        self._tilt_end_s = r.tilt_end_s
+        self._t0_utc, self._t0_clock = r.tilt_end_utc, r.tilt_end_s
+        self._event(
+            f"{r.message}; the stage stands at {position:.4f} deg as the run file left it: "
+            "no reference move, no motion"
+        )
+
     def _make_ready(self) -> None:
         self.stage.connect()
         self.stage_policy.make_ready(self._announce)
         self.halt_control.checkpoint()
-        cam = self.p.camera
-        self.camera_policy.connect(
-            CameraSettings(
-                iso=cam.iso,
-                shutter_s=cam.shutter_s,
-                f_number=cam.f_number,
-                image_quality=cam.image_quality,
-            )
-        )
+        self.camera_policy.connect(self._camera_settings())
         self._origin_deg = self.stage_policy.position_deg()
         self.stage_policy.last_deg = self._origin_deg
         self._event("stage referenced, camera configured")

@@ -162,3 +162,26 @@ class RunOutcome:
     step: str
     frames: int
     """Frames recorded (acknowledged by the run file)."""
+
+
+@dataclass(frozen=True)
+class Rejoin:
+    """Where an interrupted run is taken up again (``labctl resume``): the engine moves
+    nothing and references nothing; it checks that the stage stands, in closed loop and
+    referenced, within ``tolerance_deg`` of ``position_deg``, configures the camera, and
+    goes on with its planned steps as if it had never stopped."""
+
+    avalanche: int
+    """The avalanche the run was in (its record continues when ``tilt_end_s`` is set)."""
+    origin_deg: float
+    """The original run's origin: the stage angle read when its axis was made ready, deg."""
+    position_deg: float
+    """Where the run file left the stage, degrees."""
+    tilt_end_s: float
+    """Clock time of the avalanche's t = 0 on this rig's clock."""
+    tilt_end_utc: dt.datetime
+    """The same moment in UTC (the run's times go on from it)."""
+    calibration: Calibration | None
+    message: str
+    """What the run file's events say about the gap."""
+    tolerance_deg: float = 0.01

@@ -131,14 +131,17 @@ class JournalWriter:
     in one ``os.write`` followed by ``os.fsync``, at :meth:`commit`. ``fsync=False`` is only
     for scratch journals that are thrown away (rebuilding a crashed run)."""
 
-    def __init__(self, path: Path, *, fsync: bool = True) -> None:
+    def __init__(self, path: Path, *, fsync: bool = True, append: bool = False) -> None:
         self.path = path
         self._fsync = fsync
-        self._fd: int | None = os.open(
-            path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | os.O_CLOEXEC, 0o644
-        )
+        flags = os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC
+        if not append:
+            flags |= os.O_CREAT | os.O_EXCL
+        self._fd: int | None = os.open(path, flags, 0o644)
         self._pending: list[bytes] = []
-        self._torn = False
+        self._torn = append
+        """``append`` continues an existing journal (a resumed run): its first write starts
+        on a fresh line, in case a crash tore the last one."""
 
     def add(self, fields: Mapping[str, Any]) -> None:
         """Queue one line (encoded now, so a bad value fails here, before any write)."""

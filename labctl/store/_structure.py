@@ -79,6 +79,17 @@ def create_h5(path: Path) -> h5py.File:
     return h5py.File(fid)
 
 
+def open_h5(path: Path) -> h5py.File:
+    """Open an existing run file for writing, with the access settings of
+    :func:`create_h5` (the earliest format is kept: nothing is upgraded)."""
+    fapl = h5p.create(h5p.FILE_ACCESS)
+    fapl.set_fclose_degree(h5f.CLOSE_STRONG)
+    fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)
+    fapl.set_cache(0, 521, _CHUNK_CACHE_BYTES, 0.75)
+    fid = h5f.open(os.fsencode(path), h5f.ACC_RDWR, fapl=fapl)
+    return h5py.File(fid)
+
+
 def _str_array(values: Sequence[str]) -> NDArray[Any]:
     return np.array(list(values), dtype=STR)
 
@@ -404,4 +415,46 @@ def create_avalanche(
         sim["time_s"] = ts
         sim["drum"] = dr
         state.truth = Column(ds)
+    return state
+
+
+def reopen_avalanche(f: h5py.File, index: int, n_drums: int) -> AvalancheState:
+    """The state of avalanche ``index`` as :func:`create_avalanche` left it, to append to
+    (a resumed run): its rows cut to the committed ones, its end time cleared."""
+    g = f[avalanche_name(index)]
+    th, fr, st = g[THETA], g[FRAMES], g[STAGE]
+    cols: dict[str, Column] = {
+        "time_s": Column(th["time_s"]),
+        "theta_deg": Column(th["theta_deg"]),
+        "sigma_deg": Column(th["sigma_deg"]),
+        "quality": Column(th["quality"], typed_memory=True),
+        "frames": Column(fr["data"], typed_memory=True),
+        "seq": Column(fr["seq"]),
+        "size_bytes": Column(fr["size_bytes"]),
+        "crc32": Column(fr["crc32"]),
+        "stage_deg": Column(fr["stage_deg"]),
+        "preview": Column(g["preview"]["data"]),
+    }
+    for k in range(n_drums):
+        cols[drum_name(k)] = Column(th[drum_name(k)])
+        cols[drum_name(k) + "_errors"] = Column(th[drum_name(k) + "_errors"])
+    stage_cols = {key: Column(st[key]) for key in ("time_s", "position_deg")}
+    state = AvalancheState(index, g, th, st, cols, stage_cols)
+    if SIMULATION in g:
+        state.truth = Column(g[SIMULATION]["theta_true_deg"])
+    rows = int(g.attrs[N_COMMITTED])
+    stage_rows = int(st.attrs[N_COMMITTED])
+    for col in cols.values():
+        col.truncate(rows)
+    if state.truth is not None:
+        state.truth.truncate(rows)
+    for col in stage_cols.values():
+        col.truncate(stage_rows)
+    state.rows = state.committed = rows
+    state.stage_rows = state.stage_committed = stage_rows
+    if rows:
+        state.last_time_s = float(th["time_s"][rows - 1])
+    if stage_rows:
+        state.last_stage_time_s = float(st["time_s"][stage_rows - 1])
+    g.attrs.modify("end_time", "")
     return state

@@ -72,6 +72,8 @@ from labctl.store._structure import (
     AvalancheState,
     create_avalanche,
     create_h5,
+    open_h5,
+    reopen_avalanche,
     structure_note_text,
     write_root,
 )
@@ -236,6 +238,86 @@ class RunWriter:
             if isinstance(exc, Exception):
                 raise RunFileError(f"{self.path}: cannot create the run file: {exc}") from exc
             raise
+
+    @classmethod
+    def reopen(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        continue_avalanche: bool,
+        reserve_bytes: int = DEFAULT_RESERVE_BYTES,
+    ) -> RunWriter:
+        """Reopen an ``interrupted`` (or ``failed``) run file to continue it
+        (``labctl resume``).
+
+        Everything committed stays as it is; rows beyond the committed counts (a record torn
+        by the crash) are cut; the status is ``running`` again until :meth:`close`. With
+        ``continue_avalanche`` the last avalanche is open again and :meth:`record` appends
+        to it; otherwise the next :meth:`begin_avalanche` starts a new one. The journal is
+        appended to, the disk reserve made again. Raises :class:`RunFileError` when the file
+        is not ``interrupted`` or cannot be opened for writing.
+        """
+        from labctl.store._reader import open_run
+
+        p = Path(path)
+        with open_run(p) as src:
+            if src.status not in ("interrupted", "failed"):
+                raise RunFileError(
+                    f"{p}: status is {src.status!r}; only an interrupted (or failed) run can be "
+                    "continued (labctl recover closes a run whose writer died as interrupted)"
+                )
+            if continue_avalanche and not src.avalanches:
+                raise RunFileError(f"{p}: no avalanche to continue")
+            provenance = dict(src.provenance)
+            protocol_text, n_drums = src.protocol_text, src.n_drums
+            frames_total = src.n_frames
+        w = cls.__new__(cls)
+        w.run_id = p.stem
+        w.protocol_text = protocol_text
+        w.n_drums = n_drums
+        w.out_dir = p.parent
+        w.path = p
+        w.run_dir = run_dir_path(p)
+        w.journal_path = w.run_dir / JOURNAL_NAME
+        w.stats = WriterStats()
+        w.provenance = provenance
+        w.simulated = provenance.get("seed") is not None
+        w._durable = True
+        w._structure_note = structure_note_text()
+        w._reserve_path = w.run_dir / RESERVE_NAME
+        w._av = None
+        w._frames_total = frames_total
+        w._status = "running"
+        try:
+            w._f = open_h5(p)
+        except Exception as exc:
+            raise RunFileError(f"{p}: cannot be opened to continue it: {exc}") from exc
+        try:
+            w._fd = int(w._f.id.get_vfd_handle())
+            f = w._f
+            w._n_avalanches = int(f.attrs[N_AVALANCHES])
+            w._n_avalanches_on_disk = w._n_avalanches
+            ev = f[EVENTS]
+            w._events_rows = w._events_committed = int(ev.attrs[N_COMMITTED])
+            for name in ("time_s", "utc", "avalanche", "step", "message"):
+                if ev[name].shape[0] > w._events_rows:
+                    ev[name].resize(w._events_rows, axis=0)
+            if continue_avalanche:
+                w._av = reopen_avalanche(w._f, w._n_avalanches, n_drums)
+            a = f.attrs
+            a.modify("status", "running")
+            a.modify("reason", "")
+            a.modify("end_time", "")
+            if reserve_bytes:
+                make_reserve(w._reserve_path, reserve_bytes)
+            w._journal = JournalWriter(w.journal_path, fsync=True, append=True)
+            w._state = "open"
+            w._commit()
+        except BaseException:
+            with suppress(Exception):
+                w._f.close()
+            raise
+        return w
 
     def _undo_create(self, created: list[Path]) -> None:
         if hasattr(self, "_f"):
