@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from labctl.estimate.fit import fit_circle, fit_line, robust_scale
+from labctl.estimate.fit import fit_circle, robust_scale
 from labctl.estimate.image import (
     FloatImage,
     Floats,
@@ -51,6 +51,9 @@ from labctl.estimate.image import (
 NOMINAL_DIAMETER_PX = 255.0
 #: Full camera width in pixels; frames of another width scale the nominal diameter.
 NOMINAL_FRAME_WIDTH_PX = 6000
+
+#: Blur (Gaussian σ, px) above which a drum's centre comes from the wall integral.
+DEFOCUS_PX = 1.2
 
 _REDUCED_RADIUS = 10.0  # lower end of each octave in reduced pixels
 _ANGLE_BINS = 48
@@ -299,15 +302,19 @@ def refine_circle(
     radius_px: float,
     *,
     search_px: float | tuple[float, float] | None = None,
-    smooth: bool = False,
+    smooth: bool | float = False,
 ) -> DrumCircle | None:
     """Sub-pixel rim fit around a coarse circle; ``None`` if no rim is found there.
 
     ``radius_px`` may be the cavity or the rim radius: the rays span ``search_px`` px
     inside and outside it (one number for both, or (inside, outside); default
     max(4, 0.15·r) px each way). Only the pixels under the rays are read. ``smooth``
-    low-passes the profiles first: it finds rims in very noisy images, at the price of a
-    content-dependent shift of a few tenths of a pixel when the wall is thin.
+    low-passes the profiles first: ``True`` a light [1 4 6 4 1] filter along and across
+    the rays (very noisy images), a number σ (px) a Gaussian of that width along the rays
+    (a defocused image: the filter matched to the blur keeps the faint rim edge above the
+    noise), at the price of a content-dependent shift of a few tenths of a pixel when the
+    wall is thin. The cavity radius comes from the wall integral, which does not depend on
+    the blur.
     """
     img = check_image(image)
     r0 = float(radius_px)
@@ -333,8 +340,12 @@ def refine_circle(
     xs = x_px - ox + ca[:, None] * radii[None, :]
     ys = y_px - oy + sa[:, None] * radii[None, :]
     prof = sample_bilinear(roi, xs, ys)
-    if smooth:
+    blur_px = 0.0
+    if smooth is True:
         prof = _smooth_rays(prof)
+    elif smooth:
+        blur_px = float(smooth)
+        prof = _gauss_rays(prof, blur_px / step)
     deriv = (prof[:, 2:] - prof[:, :-2]) / (2 * step)
     rr = radii[1:-1]
     fin = np.isfinite(deriv)
@@ -419,58 +430,103 @@ def refine_circle(
         thick = thick[thick <= max(2.0, 0.15 * r0)]
         if thick.size >= max(8, 0.3 * rays.size):
             wall = float(np.median(thick))
-    r_cav = _cavity_radius(img, fit.x_px, fit.y_px, fit.radius_px, wall)
-    if r_cav is None:
-        r_cav = fit.radius_px - wall
-    kept = np.isfinite(r_edge)
-    width = _rim_edge_width(roi, fit.x_px - ox, fit.y_px - oy, fit.radius_px, ang[kept])
+    # The cavity circle from the wall integral, iterated once at its own centre; the rim
+    # edge fit only when the interior gives no handle on it (one phase).
+    # The window of the wall integral must hold the blurred wall: the blur from the wall
+    # edge's width (20–80 % of a Gaussian edge is 1.683 σ), or the smoothing used.
+    # On a sharp frame the rim edge fit places the centre best; a defocused one (blur above
+    # DEFOCUS_PX, or edges found only on smoothed profiles) takes the wall integral's.
+    x_c, y_c, r_cav = fit.x_px, fit.y_px, fit.radius_px - wall
+    width = _wall_edge_width(img, x_c, y_c, r_cav, wall, blur_px)
+    for _ in range(2):
+        if math.isfinite(width):
+            blur_px = max(blur_px, width / 1.683)
+        defocused = smooth is not False or blur_px > DEFOCUS_PX
+        cav = _cavity_circle(img, x_c, y_c, fit.radius_px, wall, blur_px, centre=defocused)
+        if cav is None:
+            break
+        x_c, y_c, r_cav = cav
+        width = _wall_edge_width(img, x_c, y_c, r_cav, wall, blur_px)
     return DrumCircle(
-        center_px=(fit.x_px, fit.y_px),
+        center_px=(x_c, y_c),
         radius_px=r_cav,
         rim_radius_px=fit.radius_px,
         fit_rms_px=fit.rms_px,
         coverage=coverage,
-        in_frame=circle_in_frame(fit.x_px, fit.y_px, r_cav, img.shape),
+        in_frame=circle_in_frame(x_c, y_c, r_cav, img.shape),
         edge_width_px=width,
     )
 
 
-def _rim_edge_width(roi: FloatImage, cx: float, cy: float, rim_px: float, ang: Floats) -> float:
-    """20–80 % width of the rim's outer edge, px, from the mean profile of the given rays.
+def _wall_edge_width(
+    img: NDArray[Any], cx: float, cy: float, r_cav: float, wall_px: float, blur_px: float
+) -> float:
+    """20–80 % width of the wall's outer flank (against the PDMS), px: the optics' blur.
 
-    The outer half of the mean derivative peak (facing the uniform PDMS) gives its half
-    width at half maximum; for a Gaussian blur σ the 20–80 % width is 1.683 σ =
-    1.43 × HWHM. NaN when the edge is not clear.
+    The profile across the wall, averaged over every ray around the (cavity) centre (the
+    middle half of the rays at each radius, which ignores dust, bubbles and the pile
+    texture), is followed outward from its extremum in the wall (a dark or a bright wall;
+    the cavity edge for a drum without one) to the PDMS plateau; the distance between the
+    20 % and 80 % crossings of that rise is the width. A Gaussian blur σ gives 1.68 σ for a
+    thick wall (a step) and 1.13 σ for a thin one (a blurred line). NaN when no rise is
+    found.
     """
-    if ang.size < 8:
-        return math.nan
-    u = np.arange(-4.0, 6.01, 0.25)
+    step = 0.25
+    reach = wall_px + 4.0 + 5.0 * blur_px
+    u = np.arange(-1.0 - 2.0 * blur_px, reach + step / 2, step)
+    n_rays = int(np.clip(round(2 * math.pi * r_cav / 2.0), 64, 720))
+    ang = (np.arange(n_rays) + 0.5) * 2 * math.pi / n_rays
+    rmax = r_cav + float(u[-1])
+    x0, y0 = math.floor(cx - rmax - 2), math.floor(cy - rmax - 2)
+    roi = grey_region(img, x0, y0, math.ceil(cx + rmax + 3), math.ceil(cy + rmax + 3))
+    ox, oy = max(0, x0), max(0, y0)
     prof = sample_bilinear(
         roi,
-        cx + np.cos(ang)[:, None] * (rim_px + u)[None, :],
-        cy + np.sin(ang)[:, None] * (rim_px + u)[None, :],
+        cx - ox + np.cos(ang)[:, None] * (r_cav + u)[None, :],
+        cy - oy + np.sin(ang)[:, None] * (r_cav + u)[None, :],
     )
     prof = prof[np.isfinite(prof).all(axis=1)]
-    if prof.shape[0] < 8:
+    n = prof.shape[0]
+    if n < 16:
         return math.nan
-    mean = prof.mean(axis=0)
-    d = np.gradient(mean, u)
-    k0 = int(np.argmin(np.abs(u)))
-    win = slice(max(0, k0 - 6), k0 + 7)
-    local = d[win]
-    sgn = 1.0 if abs(float(local.max())) >= abs(float(local.min())) else -1.0
-    e = sgn * d
-    kp = int(np.argmax(e[win])) + (win.start or 0)
-    peak = float(e[kp])
-    if not peak > 0:
+    mid = np.sort(prof, axis=0)[n // 4 : n - n // 4].mean(axis=0)
+    plateau = float(np.mean(mid[-max(2, round(1.5 / step)) :]))
+    in_wall = u <= wall_px + 2.0 + 2.0 * blur_px
+    k = int(np.argmax(np.where(in_wall, np.abs(mid - plateau), -1.0)))
+    depth = float(mid[k]) - plateau
+    if abs(depth) < 1e-6:
         return math.nan
-    k = kp
-    while k + 1 < e.size and e[k + 1] > 0.5 * peak:
-        k += 1
-    if k + 1 >= e.size:
-        return math.nan
-    half = u[k] + (e[k] - 0.5 * peak) / (e[k] - e[k + 1]) * (u[k + 1] - u[k]) - u[kp]
-    return float(1.43 * half)
+    frac = (mid[k:] - plateau) / depth  # 1 at the extremum, 0 on the plateau
+    rel = u[k:]
+
+    def crossing(level: float) -> float:
+        below = np.flatnonzero(frac < level)
+        if below.size == 0 or below[0] == 0:
+            return math.nan
+        j = int(below[0])
+        return float(
+            rel[j - 1] + (frac[j - 1] - level) / (frac[j - 1] - frac[j]) * (rel[j] - rel[j - 1])
+        )
+
+    return crossing(0.2) - crossing(0.8)
+
+
+def _gauss_rays(prof: Floats, sigma: float) -> Floats:
+    """Gaussian low-pass of σ ``sigma`` samples along each ray; NaN (outside the image)
+    stays NaN and does not leak into valid samples."""
+    fin = np.isfinite(prof)
+    v = np.where(fin, prof, 0.0)
+    w = fin.astype(np.float64)
+    half = max(1, math.ceil(3.0 * sigma))
+    taps = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    vp = np.pad(v, ((0, 0), (half, half)))
+    wp = np.pad(w, ((0, 0), (half, half)))
+    n = prof.shape[1]
+    num = sum(c * vp[:, k : k + n] for k, c in enumerate(taps))
+    den = sum(c * wp[:, k : k + n] for k, c in enumerate(taps))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out: Floats = np.where(fin & (den > 0.5 * taps.sum()), num / den, np.nan)
+    return out
 
 
 def _smooth_rays(prof: Floats) -> Floats:
@@ -504,24 +560,35 @@ def _smooth_rays(prof: Floats) -> Floats:
     return out
 
 
-def _cavity_radius(
-    img: NDArray[Any], cx: float, cy: float, rim_px: float, wall_hint_px: float
-) -> float | None:
-    """Cavity radius from the integral of radial profiles across the wall, px.
+def _cavity_circle(
+    img: NDArray[Any],
+    cx: float,
+    cy: float,
+    rim_px: float,
+    wall_hint_px: float,
+    blur_px: float,
+    *,
+    centre: bool,
+) -> tuple[float, float, float] | None:
+    """Cavity centre (x, y) and radius from the integral of radial profiles across the wall, px.
 
     Along a ray from inside the cavity (a) to the PDMS (b), a profile with interior level
-    I_in up to the cavity radius R, any wall profile, and the PDMS level I_out beyond it
-    integrates to S = I_in (R − a) + I_out (b − R) + q, where q is the same for every ray
-    (the wall's own contrast). Rays through fluid and through pile have different I_in,
-    so a robust linear fit of S + a·I_in − b·I_out against (I_in − I_out) over all rays
-    gives R as its slope. The integral is linear in the edge positions, so this is exact
-    for area-sampled images and any symmetric blur inside [a, b]; it does not depend on
-    locating the (often sub-pixel, low-contrast) inner wall edge. ``None`` when the rays
-    do not see two clearly different interiors (a drum of one phase), or the result is
-    not inside the wall.
+    I_in up to the cavity radius R(φ), any wall profile, and the PDMS level I_out beyond it
+    integrates to S = I_in (R(φ) − a) + I_out (b − R(φ)) + q, where q is the same for
+    every ray (the wall's own contrast). Off the true centre by (dx, dy), R(φ) = R + dx cos φ
+    + dy sin φ to first order, so a robust linear fit of S + a·I_in − b·I_out against
+    (I_in − I_out)·(1, cos φ, sin φ) and a constant over all rays gives R, dx and dy. Rays
+    through fluid and through pile have different I_in, which separates R from q. The
+    integral is linear in the edge positions, so this is exact for area-sampled images and
+    any symmetric blur inside [a, b]: it does not depend on locating the (often sub-pixel,
+    low-contrast, or blurred) wall edges, and a defocused frame gives the same circle as a
+    sharp one. ``blur_px`` (a Gaussian σ) widens the window so that it holds the blurred
+    wall whole. With ``centre`` False only R is fitted (the centre is kept). ``None``
+    when the rays do not see two clearly different interiors (a drum of one phase), or
+    the result is not inside the wall.
     """
-    inner = max(4.0, 0.1 * rim_px, 2.0 * wall_hint_px + 3.0)
-    outer = max(3.0, 0.05 * rim_px)
+    inner = max(4.0, 0.1 * rim_px, 2.0 * wall_hint_px + 3.0) + 2.5 * blur_px
+    outer = max(3.0, 0.05 * rim_px) + 2.5 * blur_px
     step = 0.25
     radii = np.arange(rim_px - inner, rim_px + outer + step / 2, step)
     n_rays = int(np.clip(round(2 * math.pi * rim_px / 2.0), 64, 720))
@@ -534,7 +601,8 @@ def _cavity_radius(
         cx - ox + np.cos(ang)[:, None] * radii[None, :],
         cy - oy + np.sin(ang)[:, None] * radii[None, :],
     )
-    prof = prof[np.isfinite(prof).all(axis=1)]
+    whole = np.isfinite(prof).all(axis=1)
+    prof, ang = prof[whole], ang[whole]
     if prof.shape[0] < 24:
         return None
     a, b = float(radii[0]), float(radii[-1])
@@ -544,18 +612,29 @@ def _cavity_radius(
     area = step * (prof.sum(axis=1) - 0.5 * (prof[:, 0] + prof[:, -1]))
     x = i_in - i_out
     y = area + a * i_in - b * i_out
-    order = np.argsort(x)
-    x, y = x[order], y[order]
     spread = float(np.percentile(x, 90) - np.percentile(x, 10))
     if spread < 0.2 * float(np.max(np.abs(x))) or spread < 10.0:
         return None
-    fit = fit_line(x, y)
-    if fit is None:
-        return None
-    r_cav = fit.b
+    # The centre only from a full circle of rays: an arc cut by the frame edge leaves the
+    # shift along the cut poorly determined, and the rim edge fit gives it better there.
+    full = centre and whole.mean() >= 0.95
+    columns = [x, x * np.cos(ang), x * np.sin(ang)] if full else [x]
+    design = np.column_stack([*columns, np.ones_like(x)])
+    keep = np.ones(x.size, dtype=bool)
+    sol = np.zeros(design.shape[1])
+    for _ in range(3):  # least squares, twice with 3σ rejection (dust, texture, a bubble)
+        if keep.sum() < 24:
+            return None
+        sol, *_ = np.linalg.lstsq(design[keep], y[keep], rcond=None)
+        res = y - design @ sol
+        keep = np.abs(res - np.median(res[keep])) <= 3.0 * robust_scale(res[keep], floor=1e-6)
+    r_cav = float(sol[0])
+    dx, dy = (float(sol[1]), float(sol[2])) if len(columns) == 3 else (0.0, 0.0)
     if not (rim_px - inner + 1.0 <= r_cav <= rim_px + 0.5):
         return None
-    return r_cav
+    if math.hypot(dx, dy) > max(2.0, 0.1 * rim_px):
+        return None
+    return cx + dx, cy + dy, r_cav
 
 
 def reading_order(centres: list[tuple[float, float]], radius_px: float) -> list[int]:
@@ -590,11 +669,14 @@ def find_drums(
     out: list[DrumCircle] = []
     for c in coarse_circles(img, radius_px=radius_px, max_drums=max_drums):
         window = (max(4.0, 0.2 * c.r), max(6.0, 0.3 * c.r))
-        smooth = False
-        ref = refine_circle(img, c.x, c.y, c.r, search_px=window)
-        if ref is None or ref.coverage < 0.25:
-            smooth = True  # a very noisy image: try again on low-passed profiles
-            ref = refine_circle(img, c.x, c.y, c.r, search_px=window, smooth=True)
+        # Sharp first; then low-passed profiles for a noisy image, and Gaussians matched
+        # to ever stronger defocus (σ in px, relative to the drum size).
+        ref: DrumCircle | None = None
+        smooth: bool | float = False
+        for smooth in (False, True, *(k * max(1.0, 0.02 * c.r) for k in (1.0, 2.0, 4.0))):
+            ref = refine_circle(img, c.x, c.y, c.r, search_px=window, smooth=smooth)
+            if ref is not None and ref.coverage >= 0.6:
+                break
         if ref is None or ref.coverage < 0.25:
             continue
         if math.hypot(ref.center_px[0] - c.x, ref.center_px[1] - c.y) > 0.25 * c.r:

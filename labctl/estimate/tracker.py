@@ -786,7 +786,7 @@ def estimate_frame(
     """One-shot: find every drum in ``image`` and measure θ (image angle minus ``roll_deg``)."""
     img, angle = _unpack(image, None)
     drums = find_drums(img, radius_px=radius_px)
-    specs = [DrumSpec(d.center_px, d.radius_px, d.rim_radius_px) for d in drums]
+    specs = [DrumSpec(d.center_px, d.radius_px, d.rim_radius_px, d.edge_width_px) for d in drums]
     fits = measure_surfaces(img, specs, window_fraction=window_fraction)
     out = []
     for k, (d, fit) in enumerate(zip(drums, fits, strict=True)):
