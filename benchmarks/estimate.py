@@ -5,6 +5,7 @@ Run from the repository root, on an otherwise idle core::
     python benchmarks/estimate.py            # everything (about two minutes)
     python benchmarks/estimate.py --quick    # fewer angles and frames
     python benchmarks/estimate.py --speed    # only the speed section
+    python benchmarks/estimate.py --styles   # only the adversarial style table
 
 Accuracy is measured on the simulated micrographs (``simulators.render``, the world's true
 θ plus the camera roll is the truth of the image angle) at the renderer's default 1/4
@@ -214,6 +215,103 @@ def accuracy_synth(n: int) -> None:
             print(f"  {name:<10} {label:<28} {rms:8.4f} {bias:+8.4f} {cnt:>3}/{n}")
 
 
+def accuracy_styles(seeds: int) -> None:
+    """The adversarial styles of ``tests/test_estimate_scenes.py`` at 3000 × 2000, 12 drums.
+
+    Per style: drums measured ``ok`` of those a person would measure (a pile wholly in the
+    frame), how many more came with a θ flagged ``poor_fit``, RMS and max |error| of the
+    ``ok`` ones, RMS of error/σ over every drum with a θ, drums cut by the frame edge
+    given an ``ok`` θ (must be 0), frames/s from the JPEG bytes (decoding included, the
+    drums known: a run's steady state), and the Canny + Hough baseline's RMS and max on
+    the same drums.
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_estimate_scenes import STYLES, style_frame
+
+    from drivers.camera import decode_image
+
+    print(f"\nadversarial scenes, 3000 × 2000, 12 drums, {seeds} frames per style")
+    head = (
+        f"  {'style':<15} {'ok':>7} {'+poor':>5} {'RMS °':>7} {'max °':>6} {'err/σ':>6} "
+        f"{'cut ok':>6} {'fps':>5} | {'Hough RMS':>9} {'max °':>6}"
+    )
+    print(head)
+    for name in STYLES:
+        ok_err: list[float] = []
+        z: list[float] = []
+        base: list[float] = []
+        n_meas = n_poor = cut_ok = 0
+        n_truth = 0
+        t_frame = math.inf
+        for seed in range(seeds):
+            sc = style_frame(name, seed)
+            raw = sc.jpeg
+            assert raw is not None
+            tracker = DrumTracker()
+            tracker.measure(decode_image(raw), stage_angle_deg=0.0)  # finds the drums
+            for _ in range(2):
+                t0 = time.perf_counter()
+                est = tracker.measure(decode_image(raw), stage_angle_deg=0.0)
+                t_frame = min(t_frame, time.perf_counter() - t0)
+            img = decode_image(raw)
+            for t in sc.drums:
+                near = [
+                    d
+                    for d in est.drums
+                    if math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy) < 0.5 * t.radius
+                ]
+                n_truth += t.measurable
+                if not near:
+                    continue
+                d = near[0]
+                if not t.measurable:
+                    cut_ok += d.quality == "ok"
+                    continue
+                if d.theta_deg is not None and d.sigma_deg:
+                    z.append((d.theta_deg - t.theta_deg) / d.sigma_deg)
+                if d.quality == "ok" and d.theta_deg is not None:
+                    n_meas += 1
+                    ok_err.append(d.theta_deg - t.theta_deg)
+                elif d.theta_deg is not None:
+                    n_poor += 1
+                circle = DrumCircle(d.center_px, d.radius_px, d.radius_px, 0.0, 1.0, True)
+                b = baseline_theta(img, circle)
+                if b is not None:
+                    base.append(b - t.theta_deg)
+        rms, _, mx, _ = _stats(ok_err)
+        brms, _, bmx, _ = _stats(base)
+        zr = float(np.sqrt(np.mean(np.square(z)))) if z else math.nan
+        print(
+            f"  {name:<15} {n_meas:>3}/{n_truth:<3} {n_poor:>5} {rms:7.3f} {mx:6.3f} {zr:6.2f} "
+            f"{cut_ok:>6} {1 / t_frame:5.1f} | {brms:9.3f} {bmx:6.2f}"
+        )
+
+
+def speed_jpeg(frames: int) -> None:
+    """Frames/s at 6000 × 4000 as the camera delivers them: JPEG bytes in, θ out."""
+    from drivers.camera import decode_image
+    from simulators.sim_camera import encode_jpeg
+
+    img = render_frame(3.0, 1.0, 1)[0]
+    raw = encode_jpeg(img, 95)
+    tracker = DrumTracker()
+    tracker.measure(decode_image(raw), stage_angle_deg=0.0)
+    t_dec = t_all = math.inf
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        pixels = decode_image(raw)
+        t1 = time.perf_counter()
+        tracker.measure(pixels, stage_angle_deg=0.0)
+        t2 = time.perf_counter()
+        t_dec, t_all = min(t_dec, t1 - t0), min(t_all, t2 - t0)
+    verdict = "meets" if 1 / t_all >= TARGET_FPS else "misses"
+    print(
+        f"  6000 × 4000 JPEG ({len(raw) / 1e6:.1f} MB, quality 95): decode "
+        f"{1e3 * t_dec:.0f} ms + θ {1e3 * (t_all - t_dec):.0f} ms = {1 / t_all:.1f} frames/s "
+        f"({verdict} ≥ {TARGET_FPS:.0f})"
+    )
+
+
 def speed(
     make: Callable[[], NDArray[np.uint8]], frames: int, target_fps: float, *, rounds: int = 5
 ) -> None:
@@ -255,14 +353,19 @@ def speed_all(quick: bool) -> None:
         return np.ascontiguousarray(img[100:1180])
 
     speed(hd, 10 if quick else 30, TARGET_FPS)
+    speed_jpeg(3 if quick else 8)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer angles, seeds and frames")
     ap.add_argument("--speed", action="store_true", help="only the speed section")
+    ap.add_argument("--styles", action="store_true", help="only the adversarial style table")
     args = ap.parse_args()
     quick = args.quick
+    if args.styles:
+        accuracy_styles(1 if quick else 3)
+        return
     if not args.speed:
         thetas = (
             [-50.0, -25.0, 0.0, 25.0, 50.0] if quick else [float(t) for t in range(-50, 51, 10)]
@@ -276,6 +379,7 @@ def main() -> None:
             [1] if quick else [1, 2],
         )
         accuracy_synth(8 if quick else 30)
+        accuracy_styles(1 if quick else 3)
     speed_all(quick)
 
 

@@ -330,7 +330,7 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_estimate(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.estimate.cli import run
 
-    return run(list(args.images), args.json, args.zero, out)
+    return run(list(args.images), args.json, args.zero, out, overlay_dir=args.overlay)
 
 
 # -- analyze -------------------------------------------------------------------------------
@@ -578,6 +578,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", metavar="IMAGE", help="JPEG, PNG or TIFF drum photos")
     p.add_argument("--json", action="store_true")
     p.add_argument("--zero", metavar="IMAGE", help="flat-pile image: calibrate the camera roll")
+    p.add_argument(
+        "--overlay", metavar="DIR", help="write DIR/<image>.overlay.png: what the estimator saw"
+    )
     p.set_defaults(handler=cmd_estimate)
 
     p = sub.add_parser("stage", help="operate the rotation stage: info, reference, move, stop")

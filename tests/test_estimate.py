@@ -155,18 +155,30 @@ def test_theta_over_angle_and_position(
     assert 0.0 < d.sigma_deg < 0.6
 
 
-def test_sigma_reflects_the_scatter() -> None:
-    """Over many drums the reported σ is not smaller than the actual error spread."""
-    errs, sigmas = [], []
-    rng = np.random.default_rng(5)
-    for seed in range(10):
-        theta = float(rng.uniform(-30, 30))
-        out = tile(theta, look=LOOK, seed=100 + seed, radius=R, size=SIZE)
-        d = estimate_frame(out.image).drums[0]
-        assert d.theta_deg is not None and d.sigma_deg is not None
-        errs.append(d.theta_deg - theta)
-        sigmas.append(d.sigma_deg)
-    assert float(np.sqrt(np.mean(np.square(errs)))) <= 1.2 * float(np.mean(sigmas))
+def test_sigma_is_calibrated_both_ways() -> None:
+    """Over many drums the RMS of error/σ lies in [0.7, 1.5]: σ neither too small nor too big.
+
+    Adversarial scenes (sharp and defocused) at the benchmark's 3000 × 2000: a σ 4.7 times
+    too large gives RMS(error/σ) ≈ 0.25, one too small by 2 about 2.4.
+    """
+    from test_estimate_scenes import style_frame
+
+    for style in ("sharp", "defocus"):
+        z = []
+        for seed in range(2):
+            sc = style_frame(style, 40 + seed)
+            est = estimate_frame(sc.image)
+            for t in sc.drums:
+                near = [
+                    d
+                    for d in est.drums
+                    if math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy) < 0.5 * t.radius
+                ]
+                if near and near[0].theta_deg is not None and near[0].sigma_deg:
+                    z.append((near[0].theta_deg - t.theta_deg) / near[0].sigma_deg)
+        assert len(z) >= 16, style
+        rms_z = float(np.sqrt(np.mean(np.square(z))))
+        assert 0.7 <= rms_z <= 1.5, f"{style}: RMS(error/σ) = {rms_z:.2f} over {len(z)} drums"
 
 
 # --- roll -------------------------------------------------------------------------------

@@ -96,7 +96,7 @@ def test_batch_mixes_reduction_factors_and_band_widths() -> None:
     img = render((240, 380), drums, look, seed=3).image
     specs = [DrumSpec((d.cx, d.cy), d.radius, d.radius + look.wall_px) for d in drums]
     batch = measure_surfaces(img, specs)
-    assert all(f.quality == OK for f in batch)
+    assert all(f.theta_image_deg is not None for f in batch)
     for a, b in zip(batch, _one_by_one(img, specs), strict=True):
         _same(a, b)
 

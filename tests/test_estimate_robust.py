@@ -14,11 +14,12 @@ import zlib
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_estimate_synth import Look, scaled_look, tile
 
-from labctl.estimate import OK, POOR_FIT, estimate_frame
+from labctl.estimate import OK, POOR_FIT, DrumEstimate, estimate_frame
+from labctl.estimate.drums import FLUID_PDMS_LIMIT_GREY
 
 R = 60.0
 SIZE = 144
@@ -81,6 +82,17 @@ def test_spec_hard_scenario_never_lies() -> None:
     assert given_theta >= 2
 
 
+def _measure_contrast(
+    theta: float, fluid: float, contrast: float, inverted: bool, seed: int
+) -> tuple[float, tuple[DrumEstimate, ...]]:
+    pile = fluid - contrast
+    if inverted:
+        fluid, pile = pile, fluid
+    look = scaled_look(R, fluid=fluid, pile=pile, texture_std=0.15 * contrast)
+    out = tile(theta, look=look, seed=seed, radius=R, size=SIZE)
+    return fluid, estimate_frame(out.image).drums
+
+
 @settings(max_examples=10, deadline=None)
 @given(
     theta=st.floats(-50.0, 50.0),
@@ -92,15 +104,29 @@ def test_spec_hard_scenario_never_lies() -> None:
 def test_any_contrast_and_angle(
     theta: float, fluid: float, contrast: float, inverted: bool, seed: int
 ) -> None:
-    pile = fluid - contrast
-    if inverted:
-        fluid, pile = pile, fluid
-    # Known limit: a dark fluid at the PDMS's own grey level (the drum then shows only its
-    # thin rim ring) is not always found; the looks below keep the cavity distinguishable.
-    assume(abs(fluid - Look().pdms) >= 30.0)
-    look = scaled_look(R, fluid=fluid, pile=pile, texture_std=0.15 * contrast)
-    out = tile(theta, look=look, seed=seed, radius=R, size=SIZE)
-    d = estimate_frame(out.image).drums[0]
-    assert d.quality in (OK, POOR_FIT)
-    assert d.theta_deg is not None
-    assert abs(d.theta_deg - theta) < 0.5
+    """Every look is measured to 0.5°, except inside the documented limit, where a θ may
+    be missing (drum not found, or classed a suspension) or flagged, but an ``ok`` θ is
+    never wrong."""
+    fluid_level, drums = _measure_contrast(theta, fluid, contrast, inverted, seed)
+    limited = abs(fluid_level - Look().pdms) < FLUID_PDMS_LIMIT_GREY
+    if not limited:
+        assert len(drums) == 1
+        assert drums[0].quality in (OK, POOR_FIT), drums[0].reason
+        assert drums[0].theta_deg is not None and abs(drums[0].theta_deg - theta) < 0.5
+    for d in drums:
+        if d.quality == OK:
+            assert d.theta_deg is not None and abs(d.theta_deg - theta) < 0.5
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_limit_dark_fluid_at_the_pdms_grey_never_lies(seed: int) -> None:
+    """Known limit (``labctl.estimate.drums.FLUID_PDMS_LIMIT_GREY``): a dark fluid at the
+    PDMS's own grey level leaves only the thin rim ring to find the drum by. The drum may
+    be missed, its pile classed a suspension, or its θ flagged ``poor_fit``; a θ reported
+    ``ok`` is right."""
+    theta = -35.0 + 23.0 * seed
+    fluid_level, drums = _measure_contrast(theta, Look().pdms + 90.0, 90.0, True, seed)
+    assert fluid_level == Look().pdms
+    for d in drums:
+        if d.quality == OK:
+            assert d.theta_deg is not None and abs(d.theta_deg - theta) < 0.5

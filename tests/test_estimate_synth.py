@@ -232,7 +232,10 @@ def grid_frame(
 ) -> Rendered:
     """Twelve drums on a 4 × 3 grid, turned by ``stage_deg`` about ``axis`` (CCW on screen).
 
-    The piles turn with the drums: each surface angle is ``thetas[i] + stage_deg``.
+    The piles turn with the drums: each surface angle is ``thetas[i] + stage_deg``. The
+    default look has a milder texture (10 grey levels) than the tiles': these frames
+    exercise tracking and the roll at drums of 64 px, below the D7100's 1/3 scale, and
+    their θ should come out ``ok`` (σθ within ``MAX_SIGMA_DEG``).
     """
     h, w = shape
     axis = axis or ((w - 1) / 2, (h - 1) / 2)
@@ -250,7 +253,7 @@ def grid_frame(
             yr = axis[1] - dx * math.sin(phi) + dy * math.cos(phi)
             drums.append(Drum(xr, yr, radius, thetas[k] + stage_deg, offset=0.1))
             k += 1
-    return render(shape, drums, look or scaled_look(radius, saltating=0), seed)
+    return render(shape, drums, look or scaled_look(radius, saltating=0, texture_std=10.0), seed)
 
 
 # --- the generator's own checks --------------------------------------------------------

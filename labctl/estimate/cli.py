@@ -1,4 +1,4 @@
-"""``labctl estimate IMAGE... [--json] [--zero IMAGE]``: θ of every drum in drum photos.
+"""``labctl estimate IMAGE... [--json] [--zero IMAGE] [--overlay DIR]``: θ of every drum.
 
 :func:`run` is the whole command; the application's argument parser only forwards to it.
 Any image Pillow reads works (JPEG, PNG, TIFF, colour or grey). With ``--zero`` the camera
@@ -11,6 +11,9 @@ Output: a table, or with ``--json`` a list with one object per image::
     [{"image": path, "drums": [{"center_px": [x, y], "radius_px": r,
       "theta_deg": θ or null, "sigma_deg": σ or null, "quality": "..."}]}]
 
+``--overlay DIR`` writes ``DIR/<image name>.overlay.png`` per image: drum circles coloured
+by quality, the fitted surface over the fitted part of the chord, θ ± σ and the quality.
+
 An image that cannot be read gives one line ``FILE: cannot read image: reason`` and exit
 status 1, and nothing is measured.
 """
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -94,8 +98,18 @@ def _table(results: list[tuple[str, list[DrumEstimate]]], roll_note: str) -> str
     return "\n".join(lines) + "\n"
 
 
-def run(images: list[str], as_json: bool, zero: str | None, out: TextIO) -> int:
-    """Measure θ in every image; print a table or JSON to ``out``; return the exit status."""
+def run(
+    images: list[str],
+    as_json: bool,
+    zero: str | None,
+    out: TextIO,
+    overlay_dir: str | None = None,
+) -> int:
+    """Measure θ in every image; print a table or JSON to ``out``; return the exit status.
+
+    With ``overlay_dir`` every image also gets ``DIR/<image name>.overlay.png``: the drum
+    circles, fitted surfaces, θ and quality per drum (:mod:`labctl.estimate.overlay`).
+    """
     paths = list(images) + ([zero] if zero is not None else [])
     if not images:
         out.write("estimate: no image given\n")
@@ -123,6 +137,15 @@ def run(images: list[str], as_json: bool, zero: str | None, out: TextIO) -> int:
         if tracker is not None and tracker.roll is not None:
             drums = [_apply_roll(d, tracker) for d in drums]
         results.append((p, drums))
+        if overlay_dir is not None:
+            from labctl.estimate.overlay import draw_overlay, write_overlay
+
+            target = Path(overlay_dir) / (Path(p).name + ".overlay.png")
+            try:
+                write_overlay(target, draw_overlay(loaded[p], drums))
+            except OSError as exc:
+                out.write(f"{target}: cannot write overlay: {exc.strerror or exc}\n")
+                return 1
     if as_json:
         payload: list[dict[str, Any]] = [
             {
@@ -172,4 +195,5 @@ def _apply_roll(d: DrumEstimate, tracker: DrumTracker) -> DrumEstimate:
         quality=d.quality,
         theta_image_deg=d.theta_image_deg,
         reason=d.reason,
+        offset_px=d.offset_px,
     )

@@ -24,6 +24,13 @@ drums do not overlap, so of two intersecting candidate circles only the one with
 supported rim (coverage × radius) is kept, which removes bubbles, the inner edge of a thick
 wall and texture circles; a drum cut by the frame is kept when at least 30 % of its rim
 is in the frame and the visible rim is well covered.
+
+Known limit: the drum is found by its rim and its interior against the PDMS. A fluid
+within ``FLUID_PDMS_LIMIT_GREY`` grey levels of the PDMS (a dark fluid of the PDMS's own
+grey, in inverted contrast) leaves only a thin rim ring: such a drum may be missed, its
+pile classed a suspension (about 3 in 40 clear piles in that band), or a wrong circle
+found whose θ is then flagged ``poor_fit``; a θ reported ``ok`` stays right.
+``tests/test_estimate_robust.py`` holds this limit.
 """
 
 from __future__ import annotations
@@ -52,6 +59,8 @@ NOMINAL_DIAMETER_PX = 255.0
 #: Full camera width in pixels; frames of another width scale the nominal diameter.
 NOMINAL_FRAME_WIDTH_PX = 6000
 
+#: Grey levels between fluid and PDMS below which a drum may go unmeasured (module doc).
+FLUID_PDMS_LIMIT_GREY = 30.0
 #: Blur (Gaussian σ, px) above which a drum's centre comes from the wall integral.
 DEFOCUS_PX = 1.2
 

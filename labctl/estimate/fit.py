@@ -212,7 +212,7 @@ def _theil_sen_rows(xc: Floats, ys: Floats, cnt: NDArray[np.intp]) -> Floats:
     return np.where(n_good > 0, slope, 0.0)
 
 
-def _correlation_factor_rows(e: Floats, w: Floats, max_lag: int = 12) -> Floats:
+def correlation_factor_rows(e: Floats, w: Floats, max_lag: int = 12) -> Floats:
     """Integrated autocorrelation time 1 + 2 Σ ρ_k of each row's weighted residuals (≥ 1).
 
     Per row, the residuals of the points with non-zero weight, in order, are the
@@ -321,7 +321,7 @@ def fit_lines(x: Floats, y: Floats, *, huber_k: float = 1.345, reject: float = 4
         wee = np.matmul((e * e)[:, None, :], w[:, :, None])[:, 0, 0]
         n_eff = nk.astype(np.float64)
         s2 = wee / np.maximum(s0 - 2.0 * s0 / n_eff, 1e-9)
-        tau = _correlation_factor_rows(e, w)
+        tau = correlation_factor_rows(e, w)
         slope_sigma = np.where(sxx > 0, np.sqrt(s2 * tau / sxx), np.inf)
         rms = np.sqrt(wee / s0)
     full_w = np.zeros((m, n))

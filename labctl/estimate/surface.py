@@ -45,8 +45,8 @@ Quality flags: ``ok``; ``suspension`` (no two phases, no sharp step, a step too 
 to be a pile surface, a layered interior or turbid fluid — θ is ``None``);
 ``out_of_frame`` (part of the cavity is outside the image; θ is given when at least 40 %
 of the central chord window is visible, else ``None``); ``poor_fit`` (too few inliers, σθ
-above ``MAX_SIGMA_DEG``, or the two edge methods disagree beyond 1° and 6σ; θ given, not
-to be trusted).
+above ``MAX_SIGMA_DEG``, or the two edge methods disagree beyond 1° and 6 times their
+combined σ; θ given, not to be trusted).
 
 Speed: :func:`measure_surfaces` measures all drums of a frame together, each stage on
 padded arrays of every drum at once, so the cost per frame is a few Python-level steps
@@ -72,6 +72,7 @@ from numpy.typing import NDArray
 
 from labctl.estimate.drums import circle_in_frame
 from labctl.estimate.fit import (
+    correlation_factor_rows,
     fit_lines,
     ransac_lines_2d,
     robust_scale,
@@ -88,12 +89,15 @@ POOR_FIT = Quality.POOR_FIT
 QUALITIES = (OK, SUSPENSION, OUT_OF_FRAME, POOR_FIT)
 
 #: Fits with σθ above this are flagged ``poor_fit``, degrees.
-MAX_SIGMA_DEG = 1.0
+MAX_SIGMA_DEG = 0.15
 #: Otsu effectiveness below which the drum interior is not two phases (a single Gaussian
 #: population gives 2/π ≈ 0.64).
 MIN_TWO_PHASE_ETA = 0.72
 #: A step smaller than this many robust noise σ of the fluid is no surface.
 MIN_CONTRAST_SNR = 5.0
+#: Calibration of σθ: the measured error spread over the modelled one, from the
+#: adversarial scenes of the tests and the simulated micrographs (see ``benchmarks``).
+SIGMA_SCALE = 1.1
 #: Fluid-fraction level whose crossing marks the edge.
 EDGE_LEVEL = 0.7
 
@@ -235,6 +239,7 @@ class _Fine:
     fluid_noise: float
     edge_width: float
     theta_area: float | None
+    theta_area_sigma: float  # rad, from the area points' own scatter (roughness included)
     slope_abs: float
     fluid_level: float  # at mid-chord, grey levels
     pile_level: float
@@ -300,6 +305,7 @@ class _Work:
     half_band: int = 0
     level_px: int = 0
     fine: _Fine | None = None
+    blur_px: float = 0.0
 
     @property
     def lcx(self) -> float:
@@ -699,6 +705,66 @@ def _fine_all(
     return out
 
 
+#: 20–80 % width of a Gaussian-blurred step per σ of the blur.
+_WIDTH_PER_SIGMA = 1.683
+#: Offset of the EDGE_LEVEL crossing from a blurred step's 50 % point, in σ of the blur.
+_LEVEL_Z = 0.5244  # Φ⁻¹(0.7)
+#: Blur (σ, px) from which the edges are fitted with the whole blurred profile.
+_FIT_BLUR_PX = 1.0
+
+
+def _erf(x: Floats) -> Floats:
+    """erf, vectorised (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7)."""
+    t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
+    poly = t * (
+        0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429)))
+    )
+    out: Floats = np.sign(x) * (1.0 - poly * np.exp(-x * x))
+    return out
+
+
+def _edge_fit(s_iso: Floats, f: Floats, pos: Floats, blur: Floats) -> tuple[Floats, Floats, Floats]:
+    """Edge positions from the whole blurred step, and each column's position variance.
+
+    The level crossing uses two pixels per column; a defocused edge spreads its
+    information over several σ, so there (σ at least ``_FIT_BLUR_PX``) the column's fluid
+    fraction is fitted with the blurred step f(i) = ½ erfc((i − s)/(√2 σ)) by Gauss–Newton
+    from the crossing (two steps, each at most σ), every pixel weighted by how much the
+    step moves it; the result is returned on the crossing's scale (s − 0.524 σ), so both
+    kinds of edge mean the same line. Sharper drums keep the crossing.
+
+    The variance of each column's position, Σ g² r² / (Σ g²)² with g the step's
+    sensitivity to s and r the residuals of the fluid fraction about the fitted step
+    (σ at least 0.5 px), is the measurement's own: the pixel noise and the texture where
+    the edge is, not the surface's roughness, which moves the step without leaving
+    residuals. The third result is each column's remaining Gauss–Newton step, the
+    measurement error's own sample, whose correlation along the chord the caller needs.
+    """
+    out = s_iso.copy()
+    var = np.full(s_iso.shape, np.nan)
+    err = np.full(s_iso.shape, np.nan)
+    for k in range(s_iso.shape[0]):
+        sig = max(0.5, float(blur[k]))
+        fit = float(blur[k]) >= _FIT_BLUR_PX
+        s50 = s_iso[k] + _LEVEL_Z * sig
+        fk, pk = f[k], pos[k]
+        ok = np.isfinite(fk)
+        for it in range(3 if fit else 1):
+            z = (pk - s50[:, None]) / sig
+            model = 0.5 * (1.0 - _erf(z / math.sqrt(2.0)))
+            g = np.where(ok, np.exp(-0.5 * z * z) / (sig * math.sqrt(2.0 * math.pi)), 0.0)
+            r = np.where(ok, fk - model, 0.0)
+            den = (g * g).sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                var[k] = (g * g * r * r).sum(axis=1) / (den * den)
+                err[k] = (g * r).sum(axis=1) / den
+                if fit and it < 2:
+                    s50 = s50 + np.clip(err[k], -sig, sig)
+        if fit:
+            out[k] = s50 - _LEVEL_Z * sig
+    return out, var, err
+
+
 def _profiles(
     stack: FloatImage, chords: list[_Chord], out: dict[int, _Fine | tuple[Quality, str]]
 ) -> None:
@@ -782,6 +848,8 @@ def _profiles(
     f0, f1 = f[di, ci_, k_best], f[di, ci_, k_best + 1]
     frac = np.where(f0 != f1, (f0 - EDGE_LEVEL) / (f0 - f1), 0.5)
     s_iso = np.where(has, base + boffs[di, k_best] + frac, np.nan)
+    blur = np.array([c.work.blur_px for c in chords])
+    s_iso, s_var, s_err = _edge_fit(s_iso, f, base[:, :, None] + boffs[:, None, :], blur)
     # Partial area: linear in the surface profile.
     band_ok = np.isfinite(band).sum(axis=2) == (2 * wb + 1)[:, None]
     s_area = np.where(band_ok, base - wb[:, None] - 0.5 + fz.sum(axis=2), np.nan)
@@ -815,6 +883,29 @@ def _profiles(
     )
     moved = np.where(close, shift, 0.0).sum(axis=1) / np.maximum(close.sum(axis=1), 1)
     intercept = np.where(kept.sum(axis=1) >= 6, a_iso + moved, a_iso)
+    # σθ from the columns' own measurement variances (not the roughness, which is part of
+    # the surface whose line θ is): a least-squares slope's variance, inflated by the
+    # correlation of the columns' errors along the chord (texture seen through the blur).
+    use_v = (srf.weights[:n] > 0) & np.isfinite(s_var) & np.isfinite(s_err) & np.isfinite(colf)
+    n_v = np.maximum(use_v.sum(axis=1), 1)
+    x_m = np.where(use_v, colf, 0.0).sum(axis=1) / n_v
+    xc2 = np.where(use_v, (colf - x_m[:, None]) ** 2, 0.0)
+    # The errors' correlation length is the texture's where the edge is: measured on the
+    # pile's own level beside the band (its deviations from the fitted level line along
+    # the chord), which the roughness does not touch.
+    dev = pile_col - i_p
+    dev_ok = np.isfinite(dev)
+    corr = correlation_factor_rows(np.where(dev_ok, dev, 0.0), dev_ok.astype(np.float64), 24)
+    # A fitted blurred step absorbs the texture beside it into its position, leaving no
+    # residual: a pile-side offset t (in fluid-fraction units) moves it by t·√π·σ. So the
+    # texture's spread beside the band adds (σ_t √π σ)² to every column of such a drum.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tex = row_robust_scale(dev / delta, dev_ok & np.isfinite(delta), floor=0.0)
+    s_var = (
+        s_var + np.where(blur >= _FIT_BLUR_PX, (tex * math.sqrt(math.pi) * blur) ** 2, 0.0)[:, None]
+    )
+    slope_var = (xc2 * np.where(use_v, s_var, 0.0)).sum(axis=1) * corr / xc2.sum(axis=1) ** 2
+    slope_sigma = SIGMA_SCALE * np.sqrt(slope_var)
     col_mid = c0 + 0.5 * (n_cols - 1)
     fluid_level = lev.a[:n] + lev.b[:n] * col_mid
     pile_level = lev.a[n:] + lev.b[n:] * col_mid
@@ -841,7 +932,7 @@ def _profiles(
         )
         out[wk.slot] = _Fine(
             line=line_out,
-            sigma=float(srf.slope_sigma[k]) / (1.0 + bk * bk),
+            sigma=float(slope_sigma[k]) / (1.0 + bk * bk),
             n_points=int(n_pts[k]),
             n_expected=max(ch.n_expected, 1),
             inlier_fraction=float(srf.inlier_fraction[k]),
@@ -850,6 +941,7 @@ def _profiles(
             fluid_noise=float(fluid_noise[k]),
             edge_width=edge_width,
             theta_area=theta_area,
+            theta_area_sigma=float(srf.slope_sigma[n + k]) / (1.0 + float(srf.b[n + k]) ** 2),
             slope_abs=abs(bk),
             fluid_level=float(fluid_level[k]),
             pile_level=float(pile_level[k]),
@@ -1066,6 +1158,8 @@ def _measure_batch(
                 )
                 continue
             wk.fine, wk.line = res, res.line
+            if math.isfinite(res.edge_width):
+                wk.blur_px = res.edge_width / _WIDTH_PER_SIGMA
             spread = res.edge_width if math.isfinite(res.edge_width) else 0.3 * wk.half_band
             grow = math.ceil(1.5 * spread + 3.0 * res.rms + 0.5 * res.slope_abs + 2.0)
             wk.half_band = min(max(grow, 3), wk.half_band)
@@ -1142,7 +1236,10 @@ def _judge(wk: _Work, lay: _Layering) -> SurfaceFit:
     if sigma_deg > MAX_SIGMA_DEG:
         why = f"σθ = {sigma_deg:.2f}° exceeds {MAX_SIGMA_DEG}°"
         return _result(wk, theta_deg, sigma_deg, POOR_FIT, why)
-    if theta_area_deg is not None and abs(theta_area_deg - theta_deg) > max(1.0, 6.0 * sigma_deg):
+    area_sigma_deg = math.degrees(final.theta_area_sigma)
+    if theta_area_deg is not None and abs(theta_area_deg - theta_deg) > max(
+        1.0, 6.0 * math.hypot(sigma_deg, area_sigma_deg)
+    ):
         return _result(wk, theta_deg, sigma_deg, POOR_FIT, "edge and area estimates disagree")
     if not wk.in_frame:
         why = "part of the drum is outside the frame"

@@ -52,6 +52,8 @@ FrameLike = NDArray[Any] | Frame
 CALIBRATION_VERSION = 1
 #: Significance of the χ² test that decides between one global roll and per-drum rolls.
 ROLL_CHI2_P = 0.01
+#: Systematic error of one drum's flat-pile angle added to its σ in that test, degrees.
+ROLL_SYSTEMATIC_DEG = 0.1
 _Z_99 = 2.326347874  # standard normal quantile for p = 0.01 (one-sided)
 
 
@@ -101,6 +103,8 @@ class DrumEstimate:
     quality: Quality
     theta_image_deg: float | None = None
     reason: str = ""
+    offset_px: float | None = None
+    """The chord's distance from the centre along its downward normal, px (overlays)."""
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-ready mapping (``None`` for missing numbers)."""
@@ -212,7 +216,8 @@ def roll_from_measurements(
     """Roll calibration from flat-pile image angles: per frame, {index: (θ_deg, σ_deg)}.
 
     Each drum's frames are averaged with weights 1/σ²; the drums' values are then tested
-    against their weighted mean (χ², ``len − 1`` degrees of freedom). Below the upper
+    against their weighted mean (χ², ``len − 1`` degrees of freedom, each drum's variance
+    its σ² plus ``ROLL_SYSTEMATIC_DEG``²). Below the upper
     ``p`` quantile one global roll (the weighted mean) is used, above it each drum's own.
     Raises ``ValueError`` if no drum was measured.
     """
@@ -231,7 +236,12 @@ def roll_from_measurements(
     weights = {i: sw for i, (sw, _) in sums.items()}
     total = sum(weights.values())
     mean = sum(weights[i] * offsets[i] for i in offsets) / total
-    chi2 = sum(weights[i] * (offsets[i] - mean) ** 2 for i in offsets)
+    # Each drum's own roll also carries a systematic part σθ does not hold (pixel locking
+    # of a nearly level edge, the local lens distortion): only differences beyond both
+    # make the rolls per drum.
+    chi2 = sum(
+        (offsets[i] - mean) ** 2 / (sigmas[i] ** 2 + ROLL_SYSTEMATIC_DEG**2) for i in offsets
+    )
     dof = len(offsets) - 1
     limit = chi2_limit(dof, p)
     mode = "per_drum" if dof >= 1 and chi2 > limit else "global"
@@ -656,6 +666,7 @@ class DrumTracker:
             quality=quality,
             theta_image_deg=theta,
             reason=fit.reason if quality == fit.quality else "position predicted, not confirmed",
+            offset_px=fit.offset_px,
         )
 
     def _surface(self, img: NDArray[Any], tr: TrackedDrum) -> SurfaceFit:
@@ -801,6 +812,7 @@ def estimate_frame(
                 quality=fit.quality,
                 theta_image_deg=theta,
                 reason=fit.reason,
+                offset_px=fit.offset_px,
             )
         )
     return FrameEstimate(tuple(out), angle, redetected=True)
