@@ -37,6 +37,7 @@ def _add_set(p: argparse.ArgumentParser) -> None:
 
 def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
     from labctl import protocol as proto
+    from labctl.predict import design_warnings
 
     results: list[dict[str, Any]] = []
     all_valid = True
@@ -45,6 +46,7 @@ def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
     for path in args.files:
         problems: list[Problem]
         derived: dict[str, float] | None = None
+        warnings: list[str] = []
         kind = "protocol"
         try:
             _, data = proto.read_toml(path)
@@ -56,6 +58,7 @@ def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
             else:
                 loaded = proto.load_protocol(path, args.overrides)
                 derived = proto.derived(loaded.protocol)
+                warnings = design_warnings(loaded.protocol)
             problems = []
         except InvalidFileError as exc:
             problems = list(exc.problems)
@@ -68,6 +71,7 @@ def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
                 "kind": kind,
                 "valid": not problems,
                 "errors": [p.as_dict() for p in problems],
+                "warnings": warnings,
                 "derived": derived,
             }
         )
@@ -84,6 +88,8 @@ def cmd_validate(args: argparse.Namespace, out: TextIO) -> int:
                     f"creep slope {derived['creep_slope_deg_per_decade']:.3g} deg/decade)",
                     file=out,
                 )
+                for w in warnings:
+                    print(f"{path}: warning: {w}", file=out)
     if args.json:
         json.dump(results, out, indent=2)
         out.write("\n")
@@ -140,6 +146,7 @@ def cmd_completion(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.catalog import resolve_protocol
     from labctl.plan import RigTiming, format_plan, frame_bytes_estimate, make_plan
+    from labctl.predict import design_warnings
     from labctl.protocol import load_protocol
 
     p = load_protocol(resolve_protocol(args.protocol), args.overrides).protocol
@@ -157,7 +164,21 @@ def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     else:
         print(f"plan for lab {lab.source} ({lab.lab.lab.description})", file=out)
         print(format_plan(plan, start), file=out)
+        for w in design_warnings(p):
+            print(f"warning: {w}", file=out)
     return 0
+
+
+# -- predict -------------------------------------------------------------------------------
+
+
+def cmd_predict(args: argparse.Namespace, out: TextIO) -> int:
+    from labctl import predict
+    from labctl.catalog import resolve_protocol
+    from labctl.protocol import load_protocol
+
+    p = load_protocol(resolve_protocol(args.protocol), args.overrides).protocol
+    return predict.run(p, tuple(args.angle or ()), args.json, out)
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
@@ -521,6 +542,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lab(p)
     _add_set(p)
     p.set_defaults(handler=cmd_plan)
+
+    p = sub.add_parser(
+        "predict", help="the model's θ(t) for a protocol's batch: times to angles and to flat"
+    )
+    p.add_argument("protocol", metavar="PROTOCOL")
+    p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--angle",
+        type=float,
+        action="append",
+        metavar="DEG",
+        help="also the time to reach this |θ|, degrees (repeatable)",
+    )
+    _add_set(p)
+    p.set_defaults(handler=cmd_predict)
 
     p = sub.add_parser("run", help="run an experiment: stir, sediment, zero, tilt, record")
     p.add_argument("protocol", metavar="PROTOCOL")
