@@ -117,7 +117,13 @@ def test_table_and_figures(analysis: Analysis, tmp_path: Path) -> None:
     assert "α = " in text and "heat map" in text
     names = sorted(p.name for p in (tmp_path / "figs").iterdir())
     assert names == sorted(
-        ["analysis-theta.png", "analysis-regimes.png", "analysis-slopes.png"]
+        [
+            "analysis-theta.png",
+            "analysis-regimes.png",
+            "analysis-batches.png",
+            "analysis-model.png",
+            "analysis-slopes.png",
+        ]
         + [f"analysis-heatmap-{b}.png" for b in BATCHES]
     )
     for name in names:

@@ -1,13 +1,23 @@
 """PNG figures of an analysis (matplotlib, drawn off-screen with the Agg renderer).
 
+The experiment's figures, from the run files alone (nothing of the protocol's ``[model]``):
+
 * ``analysis-theta.png`` — θ vs log t of every drum, one panel per avalanche, with the
-  model at the fitted α (measured θ_c, τ of the scaling) overlaid;
-* ``analysis-regimes.png`` — one drum per avalanche (the one with the median θ_c) on a
-  semilog axis with the two regimes of the onset fit, the creep-window line, θ_c marked,
-  and the straight-line hinge break for comparison;
-* ``analysis-slopes.png`` — |creep slope| vs Pe, the drums' dispersion as error bars, the
-  model at the fitted α (the same extraction procedure, and the asymptote ln 10/(αPe))
-  with the band of the 95 % interval of α;
+  two-law fit of the drum whose θ_c is the median; drums left out drawn dashed;
+* ``analysis-regimes.png`` (Fig. 2b) — one drum per avalanche on a semilog axis with the two
+  regimes of the onset fit, the creep-window line, θ_c marked, and the straight-line hinge
+  break for comparison;
+* ``analysis-theta-start.png`` (Fig. 2a) — a θ_start series of one batch: the mean curve of
+  each avalanche (written when some batch has avalanches at several θ_start);
+* ``analysis-batches.png`` (Fig. 3a) — the mean curve of every batch on one semilog axis;
+* ``analysis-model.png`` (Fig. 4b) — the creep law from θ_c at the joint α against
+  log(t/τ) for each batch's Pe, with the measured curves, time counted from each batch's
+  onset and scaled by its fitted τ;
+* ``analysis-slopes.png`` (Fig. 4c) — |creep slope| vs Pe, the slope's 95 % interval and the
+  Pe range from the diameter's spread as error bars, the model at the joint α with the band
+  of its 95 % interval; batches left out of α drawn hollow;
+* ``analysis-salt.png`` — water against NaCl: the mean curves of the batches with salt and of
+  the water batches of the same bead size (written when both are present);
 * ``analysis-heatmap-BATCH.png`` — the displacement maps of one avalanche's drums with the
   free surface drawn, and the activity against depth below the surface.
 
@@ -65,31 +75,21 @@ def _label(run: RunResult, av: AvalancheResult) -> str:
     return f"{run.batch} (Pe {run.peclet:.3g}){extra}"
 
 
-def _model_curve(
-    run: RunResult, av: AvalancheResult, alpha: float
-) -> tuple[np.ndarray, np.ndarray] | None:
-    if av.theta_c.n == 0 or av.time_s.size < 2:
-        return None
-    m = run.protocol.model
-    model = physics.PileModel(
-        alpha=alpha,
-        peclet=run.peclet,
-        theta_c_rad=math.radians(av.theta_c.mean),
-        tau_s=run.tau_scaling_s,
-        tau_fast_s=m.tau_fast_s,
-        n_fast=m.n_fast,
-    )
-    t = np.geomspace(max(float(av.time_s[0]), 1e-3), float(av.time_s[-1]), 400)
-    return t, np.degrees(model.curve_rad(t, math.radians(av.theta_start_deg)))
+def _mean_curve(av: AvalancheResult) -> tuple[np.ndarray, np.ndarray]:
+    """(t, mean θ over the accepted drums) at the frames where any is finite."""
+    cols = [d.drum - 1 for d in av.accepted] or list(range(av.theta_deg.shape[1]))
+    with np.errstate(all="ignore"):
+        theta = np.nanmean(av.theta_deg[:, cols], axis=1) if av.theta_deg.size else av.time_s
+    good = np.isfinite(theta) & (av.time_s > 0)
+    return av.time_s[good], theta[good]
 
 
 def theta_figure(analysis: Analysis) -> Figure:
-    """θ vs log t per drum, one panel per avalanche, with the model overlaid."""
+    """θ vs log t per drum, one panel per avalanche, with one drum's two-law fit."""
     entries = _entries(analysis)
     rows, cols = _panels(len(entries))
     fig = _figure(4.0 * cols, 3.0 * rows)
     axes = fig.subplots(rows, cols, squeeze=False)
-    alpha = analysis.alpha_model
     for k, ax in enumerate(axes.flat):
         if k >= len(entries):
             ax.set_axis_off()
@@ -97,25 +97,28 @@ def theta_figure(analysis: Analysis) -> Figure:
         run, av = entries[k]
         t = av.time_s
         good_t = t > 0
-        for d in range(av.theta_deg.shape[1]):
-            ax.plot(t[good_t], av.theta_deg[good_t, d], lw=0.7, alpha=0.6)
-        if alpha is not None:
-            curve = _model_curve(run, av, alpha)
-            if curve is not None:
-                ax.plot(*curve, "k--", lw=1.4, label=f"model, α = {alpha:.3g}")
-                ax.legend(loc="lower left", fontsize=8)
+        for d in av.drums:
+            style = "-" if d.accepted else "--"
+            ax.plot(t[good_t], av.theta_deg[good_t, d.drum - 1], style, lw=0.7, alpha=0.6)
+        rep = _representative(av)
+        if rep is not None:
+            onset = av.drums[rep].onset
+            assert onset is not None
+            tf = np.geomspace(float(t[good_t][0]), float(t[-1]), 300)
+            ax.plot(tf, onset.curve_deg(tf), "k--", lw=1.3, label=f"fit, drum {rep + 1}")
+            ax.legend(loc="lower left", fontsize=8)
         ax.set_xscale("log")
         ax.set_title(_label(run, av), fontsize=9)
         ax.set_xlabel("time since the tilt (s)")
         ax.set_ylabel("θ (deg)")
         ax.grid(True, which="major", alpha=0.3)
-    fig.suptitle("Pile angle of every drum", fontsize=11)
+    fig.suptitle("Pile angle of every drum (dashed: left out)", fontsize=11)
     return fig
 
 
 def _representative(av: AvalancheResult) -> int | None:
     """Index (0-based) of the drum whose θ_c is the median of the avalanche's."""
-    fitted = [(d.onset.theta_c_deg, d.drum - 1) for d in av.drums if d.onset is not None]
+    fitted = [(d.onset.theta_c_deg, d.drum - 1) for d in av.accepted if d.onset is not None]
     if not fitted:
         return None
     fitted.sort()
@@ -199,64 +202,198 @@ def _regimes_panel(ax: Axes, run: RunResult, av: AvalancheResult) -> None:
 
 
 def slopes_figure(analysis: Analysis) -> Figure:
-    """|Creep slope| vs Pe with the model at the fitted α."""
-    fig = _figure(6.0, 4.4)
+    """|Creep slope| vs Pe with Pe error bars and the model at the joint α (Fig. 4c)."""
+    fig = _figure(6.4, 4.6)
     ax = fig.subplots()
     entries = [(r, av) for r, av in _entries(analysis) if av.slope.n]
-    pe = np.array([r.peclet for r, _ in entries])
-    slope = np.array([abs(av.slope.mean) for _, av in entries])
-    sd = np.array([av.slope.sd if math.isfinite(av.slope.sd) else 0.0 for _, av in entries])
-    ax.errorbar(
-        pe,
-        slope,
-        yerr=sd,
-        fmt="o",
-        color="tab:blue",
-        capsize=3,
-        label="measured (mean ± sd over drums)",
-    )
-    placed: list[float] = []
-    for (r, _), x, y in zip(entries, pe, slope, strict=True):
-        stack = sum(1 for p in placed if abs(math.log(p / x)) < 0.05)
-        placed.append(x)
-        ax.annotate(
-            r.batch, (x, y), textcoords="offset points", xytext=(6, 4 - 10 * stack), fontsize=7
+    used = set(analysis.alpha.used) if analysis.alpha is not None else set()
+    for r, av in entries:
+        label = r.batch if len(r.avalanches) == 1 else f"{r.batch} #{av.index}"
+        inside = label in used
+        lo, hi = av.slope.ci95
+        y = abs(av.slope.mean)
+        yerr = [[y - min(abs(lo), abs(hi))], [max(abs(lo), abs(hi)) - y]]
+        if not all(math.isfinite(v[0]) for v in yerr):
+            yerr = [[0.0], [0.0]]
+        xerr = [[r.peclet - r.peclet_range[0]], [r.peclet_range[1] - r.peclet]]
+        ax.errorbar(
+            [r.peclet],
+            [y],
+            xerr=xerr,
+            yerr=yerr,
+            fmt="o",
+            color="tab:blue" if inside else "tab:gray",
+            mfc="tab:blue" if inside else "none",
+            capsize=3,
         )
-    alpha = analysis.alpha_model
-    if alpha is not None and pe.size:
-        grid = np.geomspace(pe.min() / 1.5, pe.max() * 1.5, 100)
+        ax.annotate(label, (r.peclet, y), textcoords="offset points", xytext=(6, 4), fontsize=7)
+    ax.errorbar([], [], fmt="o", color="tab:blue", label="measured (95 % intervals; Pe ∓ σ_d)")
+    ax.errorbar([], [], fmt="o", color="tab:gray", mfc="none", label="left out of α")
+    fit = analysis.alpha
+    if fit is not None and entries:
+        pe = np.array([r.peclet for r, _ in entries])
+        theta_c = np.nanmean([av.theta_c.mean for _, av in entries])
+        grid = np.geomspace(pe.min() / 1.6, pe.max() * 1.6, 100)
+        cos2 = math.cos(math.radians(theta_c)) ** 2
+
+        def asymptote(alpha: float) -> np.ndarray:
+            return np.asarray(np.degrees(math.log(10.0) * cos2 / (alpha * grid)))
+
         ax.plot(
             grid,
-            np.degrees(math.log(10.0) / (alpha * grid)),
+            asymptote(fit.value),
             "k-",
             lw=1.0,
-            label=f"asymptote ln 10/(αPe), α = {alpha:.3g}",
+            label=f"ln 10 cos²θ_c/(αPe), α = {fit.value:.3g}",
         )
-        same = [
-            abs(av.model_slope_deg_per_decade) if av.model_slope_deg_per_decade else np.nan
-            for _, av in entries
-        ]
-        ax.plot(
-            pe, same, "s", mfc="none", color="k", ms=8, label="model, same extraction procedure"
+        lo, hi = fit.ci95
+        ax.fill_between(
+            grid,
+            asymptote(hi),
+            asymptote(lo),
+            color="0.8",
+            alpha=0.6,
+            label=f"95 % interval of α: {lo:.3g} – {hi:.3g}",
         )
-        fit = analysis.alpha
-        if fit is not None and fit.ci95[0] is not None and fit.ci95[1] is not None:
-            lo, hi = fit.ci95
-            ax.fill_between(
-                grid,
-                np.degrees(math.log(10.0) / (hi * grid)),
-                np.degrees(math.log(10.0) / (lo * grid)),
-                color="0.8",
-                alpha=0.6,
-                label=f"95 % interval of α: {lo:.3g} – {hi:.3g}",
-            )
+        same = [abs(av.model_slope_deg_per_decade or math.nan) for _, av in entries]
+        ax.plot(pe, same, "s", mfc="none", color="k", ms=8, label="model over each window")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("Péclet number Pe")
     ax.set_ylabel("|creep slope| (deg per decade of time)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     ax.set_title("Creep slope against Pe", fontsize=11)
+    return fig
+
+
+def _by_pe(analysis: Analysis) -> list[tuple[RunResult, AvalancheResult]]:
+    """One avalanche per run (its first), sorted by Pe."""
+    return sorted(
+        ((r, r.avalanches[0]) for r in analysis.runs if r.avalanches), key=lambda e: e[0].peclet
+    )
+
+
+def _colour(k: int, n: int) -> tuple[float, float, float, float]:
+    from matplotlib import colormaps
+
+    return tuple(colormaps["viridis"](0.9 * k / max(n - 1, 1)))  # type: ignore[return-value]
+
+
+def batches_figure(analysis: Analysis) -> Figure:
+    """The mean curve of every batch on one semilog axis (Fig. 3a)."""
+    fig = _figure(6.4, 4.4)
+    ax = fig.subplots()
+    entries = _by_pe(analysis)
+    for k, (r, av) in enumerate(entries):
+        t, th = _mean_curve(av)
+        ax.plot(t, th, "-", lw=1.4, color=_colour(k, len(entries)), label=_label(r, av))
+    ax.set_xscale("log")
+    ax.set_xlabel("time since the tilt (s)")
+    ax.set_ylabel("θ (deg), mean over the accepted drums")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("All batches: fast avalanche, then creep slower at larger Pe", fontsize=10)
+    return fig
+
+
+def model_figure(analysis: Analysis) -> Figure:
+    """The creep law from θ_c at the joint α against log(t/τ) per batch (Fig. 4b)."""
+    fig = _figure(6.4, 4.4)
+    ax = fig.subplots()
+    alpha = analysis.alpha_model
+    entries = [(r, av) for r, av in _by_pe(analysis) if av.theta_c.n and math.isfinite(av.tau.mean)]
+    x = np.geomspace(1e-3, 1e6, 300)
+    for k, (r, av) in enumerate(entries):
+        colour = _colour(k, len(entries))
+        if alpha is not None:
+            m = physics.PileModel(
+                alpha=alpha, peclet=r.peclet, theta_c_rad=math.radians(av.theta_c.mean), tau_s=1.0
+            )
+            ax.plot(x, np.degrees(m.creep_rad(x, m.theta_c_rad)), "-", color=colour, lw=1.3)
+        t, th = _mean_curve(av)
+        t_c = av.fast_phase_s.mean if math.isfinite(av.fast_phase_s.mean) else 0.0
+        after = t > t_c
+        ax.plot(
+            (t[after] - t_c) / av.tau.mean,
+            th[after],
+            ".",
+            ms=2.5,
+            color=colour,
+            label=f"{_label(r, av)}: τ = {av.tau.mean:.3g} s",
+        )
+    ax.set_xscale("log")
+    ax.set_xlabel("(t − t_c) / τ")
+    ax.set_ylabel("θ (deg)")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7)
+    what = f"α = {alpha:.3g}" if alpha is not None else "no joint α"
+    ax.set_title(f"Creep law from θ_c ({what}, lines) and the measured creep (dots)", fontsize=10)
+    return fig
+
+
+def theta_start_figure(analysis: Analysis) -> Figure | None:
+    """A θ_start series of one batch (Fig. 2a), or None when no batch has one."""
+    series: dict[str, list[AvalancheResult]] = {}
+    for r in analysis.runs:
+        series.setdefault(r.batch, []).extend(r.avalanches)
+    batch, avs = max(series.items(), key=lambda kv: len({a.theta_start_deg for a in kv[1]}))
+    if len({a.theta_start_deg for a in avs}) < 2:
+        return None
+    fig = _figure(6.4, 4.4)
+    ax = fig.subplots()
+    avs = sorted(avs, key=lambda a: abs(a.theta_start_deg))
+    for k, av in enumerate(avs):
+        t, th = _mean_curve(av)
+        label = (
+            f"θ_start {av.theta_start_deg:g}°: slope {_fmt(av.slope.mean)}°/dec, "
+            f"θ_c {_fmt(av.theta_c.mean)}°"
+        )
+        ax.plot(t, np.abs(th), "-", lw=1.3, color=_colour(k, len(avs)), label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("time since the tilt (s)")
+    ax.set_ylabel("|θ| (deg), mean over the accepted drums")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(f"{batch}: the creep does not depend on θ_start", fontsize=10)
+    return fig
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if math.isfinite(v) else "-"
+
+
+def salt_figure(analysis: Analysis) -> Figure | None:
+    """Water against NaCl (None unless both are present)."""
+    salty = [r for r in analysis.runs if r.protocol.batch.salt_mol_l > 0 and r.avalanches]
+    water = [r for r in analysis.runs if r.protocol.batch.salt_mol_l == 0 and r.avalanches]
+    if not salty or not water:
+        return None
+    sizes = {r.protocol.batch.diameter_um for r in salty}
+    same = [r for r in water if r.protocol.batch.diameter_um in sizes] or water
+    fig = _figure(6.4, 4.4)
+    ax = fig.subplots()
+    for r, colour in [(r, "tab:blue") for r in same] + [(r, "tab:red") for r in salty]:
+        av = r.avalanches[0]
+        t, th = _mean_curve(av)
+        salt = r.protocol.batch.salt_mol_l
+        what = f"{salt:g} mol/L NaCl" if salt else "water"
+        ax.plot(
+            t,
+            th,
+            "-",
+            lw=1.4,
+            color=colour,
+            label=f"{r.batch} ({what}): θ_c {_fmt(av.theta_c.mean)}°",
+        )
+        if math.isfinite(av.theta_c.mean):
+            ax.axhline(av.theta_c.mean, color=colour, ls=":", lw=0.9)
+    ax.set_xscale("log")
+    ax.set_xlabel("time since the tilt (s)")
+    ax.set_ylabel("θ (deg), mean over the accepted drums")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Water against NaCl: salt raises θ_c (dotted)", fontsize=10)
     return fig
 
 
@@ -361,7 +498,8 @@ def _slug(text: str) -> str:
 def write_figures(analysis: Analysis, directory: str | Path) -> list[Path]:
     """Write every figure as PNG into ``directory`` (created if needed); the paths written.
 
-    Heat maps are written for the first avalanche of each run that has one, as
+    The θ_start series and water-against-NaCl figures are written only when the runs hold
+    them. Heat maps are written for the first avalanche of each run that has one, as
     ``analysis-heatmap-BATCH.png`` (``-N`` added when several runs share a batch name).
     """
     out = Path(directory)
@@ -375,7 +513,15 @@ def write_figures(analysis: Analysis, directory: str | Path) -> list[Path]:
 
     save(theta_figure(analysis), "analysis-theta.png")
     save(regimes_figure(analysis), "analysis-regimes.png")
+    series = theta_start_figure(analysis)
+    if series is not None:
+        save(series, "analysis-theta-start.png")
+    save(batches_figure(analysis), "analysis-batches.png")
+    save(model_figure(analysis), "analysis-model.png")
     save(slopes_figure(analysis), "analysis-slopes.png")
+    salt = salt_figure(analysis)
+    if salt is not None:
+        save(salt, "analysis-salt.png")
     seen: dict[str, int] = {}
     for run in analysis.runs:
         av = next((a for a in run.avalanches if a.heatmap is not None), None)

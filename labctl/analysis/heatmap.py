@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import io
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,8 +123,31 @@ class HeatMap:
 
 def decode_frame(data: bytes) -> FloatArray:
     """A stored frame's bytes (JPEG or any format Pillow reads) as grey levels, DN."""
+    return np.asarray(decode_grey(data), dtype=np.float64)
+
+
+def decode_grey(data: bytes) -> NDArray[np.uint8]:
+    """A stored frame's bytes as 8-bit grey levels (DN)."""
     with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("L"), dtype=np.float64)
+        return np.asarray(im.convert("L"), dtype=np.uint8)
+
+
+DECODE_THREADS = 4
+"""Frames decoded in parallel (the JPEG decoder releases the interpreter lock)."""
+DECODE_CHUNK = 16
+"""Frames decoded and held at a time."""
+
+
+def _decode_all(av: Avalanche, indices: Sequence[int]) -> dict[int, NDArray[np.uint8]]:
+    """The frames ``indices`` of ``av`` as 8-bit grey images, read in order, decoded in
+    parallel."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    raw = [(k, av.frame(k)) for k in indices]
+    workers = max(1, min(DECODE_THREADS, os.cpu_count() or 1, len(raw)))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        images = list(pool.map(decode_grey, [data for _, data in raw]))
+    return {k: im for (k, _), im in zip(raw, images, strict=True)}
 
 
 def select_pairs(
@@ -334,24 +359,34 @@ def heat_map(
     if av.n_frames < 2:
         raise ValueError(f"{av.name}: a heat map needs at least two frames")
     pairs = select_pairs(av.time_s, t_from_s, window_s, max_lag_s, min_pairs)
-    frames: dict[int, FloatArray] = {}
-    total: FloatArray | None = None
-
-    def frame(i: int) -> FloatArray:
-        nonlocal total
-        if i not in frames:
-            frames[i] = decode_frame(av.frame(i))
-            total = frames[i].copy() if total is None else total + frames[i]
-        return frames[i]
-
-    diff_sq: FloatArray | None = None
-    for i, j in pairs:
-        step = (frame(j) - frame(i)) ** 2
-        diff_sq = step if diff_sq is None else diff_sq + step
-        frames.pop(i, None)
-    assert diff_sq is not None and total is not None
-    diff_sq /= len(pairs)
     used = sorted({k for p in pairs for k in p})
+    # Integer sums of grey levels and of squared differences are exact, so this equals the
+    # sums in floating point; it is several times faster on full frames. Frames are decoded
+    # a chunk at a time and dropped once no pair needs them.
+    # 32-bit sums are exact up to 65 000 frames (255 · n) and 33 000 pairs (255² · n).
+    wide = np.int64 if len(pairs) > 30_000 else np.int32
+    total: NDArray[np.integer[Any]] | None = None
+    diff_sq: NDArray[np.integer[Any]] | None = None
+    cache: dict[int, NDArray[np.uint8]] = {}
+    todo = sorted(pairs)
+    for start in range(0, len(used), DECODE_CHUNK):
+        chunk = _decode_all(av, used[start : start + DECODE_CHUNK])
+        cache.update(chunk)
+        for im in chunk.values():
+            if total is None:
+                total = np.zeros(im.shape, dtype=np.int64 if len(used) > 60_000 else np.int32)
+            total += im
+        ready = [p for p in todo if p[0] in cache and p[1] in cache]
+        for i, j in ready:
+            step = cache[j].astype(np.int16) - cache[i]
+            if diff_sq is None:
+                diff_sq = np.zeros(step.shape, dtype=wide)
+            diff_sq += np.square(step, dtype=wide)
+        todo = [p for p in todo if p not in ready]
+        keep = min((p[0] for p in todo), default=math.inf)
+        cache = {k: v for k, v in cache.items() if k >= keep}
+    assert total is not None and diff_sq is not None
+    diff_sq_mean = diff_sq / len(pairs)
     mean_frame = total / len(used)
     xs, ys, psi, score = locate_drums(mean_frame, av)
     radii = av.drum_geometry.radius_px
@@ -366,7 +401,7 @@ def heat_map(
         maps.append(
             drum_heat_map(
                 d,
-                diff_sq,
+                diff_sq_mean,
                 mean_frame,
                 (float(xs[d]), float(ys[d])),
                 float(radii[d]),

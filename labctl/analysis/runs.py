@@ -6,8 +6,8 @@ straight-line hinge break of :func:`~labctl.analysis.fits.two_regime_fit` for co
 the creep window and its slopes (:func:`~labctl.analysis.alpha.creep_window`); α by the
 experiment's procedure (:func:`~labctl.analysis.alpha.alpha_from_slope`) and α from the
 drum's own creep fit (a/Pe); the time to reach flat, the first time after which the running
-median of |θ| over ``FLAT_MEDIAN_FRAMES`` frames stays below ``max(0.1°, 3 × the onset fit's
-rms residual)`` (``None`` when not reached), and τ from it
+median of |θ| over ``FLAT_MEDIAN_FRAMES`` frames first falls below ``max(0.1°, 3 × the onset
+fit's rms residual)`` (``None`` when not reached), and τ from it
 (:func:`~labctl.analysis.alpha.tau_from_flat`).
 
 Bad drums. A drum is left out of its avalanche's summaries, with the reasons in ``flags``,
@@ -60,7 +60,7 @@ from labctl.analysis.alpha import (
     robust_summary,
     tau_from_flat,
 )
-from labctl.analysis.fits import TwoRegimeFit, time_to_flat_s, two_regime_fit
+from labctl.analysis.fits import TwoRegimeFit, two_regime_fit
 from labctl.analysis.heatmap import HeatMap, heat_map
 from labctl.analysis.onset import OnsetFit, creep_onset_fit
 from labctl.errors import UserError
@@ -79,6 +79,8 @@ HEATMAP_MAX_LAG_S = 5.0
 THETA_C_FLOOR_DEG = 0.3
 """Smallest robust spread of θ_c between drums, degrees: a drum is off only beyond
 ``OUTLIER_Z`` times the larger of this and the drums' own spread."""
+TAU_FRAMES = 2.0
+"""The creep fit's τ counts as measured when 2τ/a spans this many frame intervals."""
 RMS_FACTOR = 4.0
 """A drum whose fit's rms residual exceeds this many times the median drum's (and 0.2°)
 does not follow its data."""
@@ -198,14 +200,30 @@ def _ok_theta(av: Avalanche) -> FloatArray:
 
 
 def _time_to_flat(t: FloatArray, theta: FloatArray, threshold_deg: float) -> float | None:
-    """First time after which the running median of |θ| stays below ``threshold_deg``, s."""
+    """First time the running median of |θ| (``FLAT_MEDIAN_FRAMES`` frames) falls below
+    ``threshold_deg``, s (None if it never does). The first crossing, not the last: a pile
+    relaxes monotonically, and a late noisy stretch must not move it."""
     good = np.isfinite(t) & np.isfinite(theta) & (t > 0)
     tg, th = t[good], np.abs(theta[good])
     if tg.size < FLAT_MEDIAN_FRAMES:
-        return time_to_flat_s(tg, th, threshold_deg)
-    windows = np.lib.stride_tricks.sliding_window_view(th, FLAT_MEDIAN_FRAMES)
-    smooth = np.median(windows, axis=1)
-    return time_to_flat_s(tg[FLAT_MEDIAN_FRAMES // 2 :][: smooth.size], smooth, threshold_deg)
+        below = np.flatnonzero(th < threshold_deg)
+        return float(tg[below[0]]) if below.size else None
+    smooth = np.median(np.lib.stride_tricks.sliding_window_view(th, FLAT_MEDIAN_FRAMES), axis=1)
+    centre = tg[FLAT_MEDIAN_FRAMES // 2 :][: smooth.size]
+    below = np.flatnonzero(smooth < threshold_deg)
+    return float(centre[below[0]]) if below.size else None
+
+
+def _tau_resolved(d: DrumResult, t: FloatArray) -> bool:
+    """Whether the creep fit's τ is measured: the creep takes ~2τ/a to enter its logarithmic
+    regime (before that it runs at 1/(2τ)), which must span ``TAU_FRAMES`` frame intervals
+    after the onset; at large Pe it is over within a frame and only θ_c − ln(τ)/a is fixed."""
+    o = d.onset
+    if o is None or not o.fast_regime_seen:
+        return False
+    after = t[t > o.t_c_s]
+    spacing = float(after[1] - after[0]) if after.size > 1 else math.inf
+    return 2.0 * o.tau_s / o.a >= TAU_FRAMES * spacing
 
 
 def _drum(index: int, t: FloatArray, theta: FloatArray, peclet: float) -> DrumResult:
@@ -362,7 +380,7 @@ def analyze_curves(
         hinge_theta=_summary([abs(d.hinge.theta_c_deg) if d.hinge else None for d in good]),
         slope=_summary([d.slope.slope_deg_per_decade if d.slope else None for d in good]),
         fast_phase_s=_summary(onset_times),
-        tau=_summary([d.onset.tau_tan_s if d.onset else None for d in good]),
+        tau=_summary([d.onset.tau_tan_s for d in good if d.onset and _tau_resolved(d, t)]),
         time_to_flat=_summary([d.time_to_flat_s for d in good]),
         tau_flat=_summary([d.tau_flat_s for d in good]),
         alpha=batch_alpha([d.alpha for d in good if d.alpha is not None], sigma_log_peclet),
