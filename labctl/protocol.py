@@ -119,6 +119,25 @@ class Tilt(_Section):
         )
 
 
+class Burst(_Section):
+    """A run of captures close together during the record, for displacement maps."""
+
+    at_s: PositiveFloat = Field(description="time of the burst's first capture after the tilt, s")
+    frames: int = Field(ge=2, le=10_000, description="captures in the burst")
+    interval_s: PositiveFloat = Field(
+        description="time between the burst's captures, s (at least the camera's cycle)"
+    )
+
+    @property
+    def end_s(self) -> float:
+        """Time of the burst's last capture, s."""
+        return self.at_s + (self.frames - 1) * self.interval_s
+
+    def times_s(self) -> NDArray[np.float64]:
+        """The burst's capture times after the tilt, s."""
+        return np.asarray(self.at_s + self.interval_s * np.arange(self.frames), dtype=np.float64)
+
+
 class Record(_Section):
     """Capture frames after the tilt."""
 
@@ -144,6 +163,11 @@ class Record(_Section):
         le=90,
         allow_inf_nan=False,
         description="stop early once every drum is below this |θ|, degrees",
+    )
+    bursts: list[Burst] = Field(
+        default_factory=list,
+        description="runs of close captures during the record (displacement maps), added "
+        "to the schedule's frames",
     )
 
 
@@ -389,6 +413,29 @@ def semantic_problems(file: str, p: Protocol) -> list[Problem]:
     angles = p.tilt.angles_deg
     if any(a == 0 for a in angles):
         out.append(Problem(file, "tilt.theta_start_deg", "a tilt of 0° starts no avalanche"))
+    previous_end = -math.inf
+    for k, burst in enumerate(sorted(r.bursts, key=lambda x: x.at_s)):
+        where = f"record.bursts[{r.bursts.index(burst)}]"
+        if r.min_interval_s is not None and burst.interval_s < r.min_interval_s:
+            out.append(
+                Problem(
+                    file,
+                    f"{where}.interval_s",
+                    f"{burst.interval_s:g} s is shorter than the camera's cycle "
+                    f"(record.min_interval_s = {r.min_interval_s:g} s)",
+                )
+            )
+        if burst.end_s > r.duration_s:
+            out.append(
+                Problem(
+                    file,
+                    f"{where}.frames",
+                    f"the burst ends at {burst.end_s:g} s, after the record",
+                )
+            )
+        if k and burst.at_s <= previous_end + (r.min_interval_s or 0.0):
+            out.append(Problem(file, f"{where}.at_s", "bursts must not overlap"))
+        previous_end = burst.end_s
     if r.stop_below_deg is not None and any(abs(a) <= r.stop_below_deg for a in angles):
         out.append(
             Problem(
@@ -450,6 +497,8 @@ def dump_toml(data: Mapping[str, Any]) -> str:
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         if isinstance(v, list):
             return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
         raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
     lines: list[str] = []
@@ -511,8 +560,22 @@ def derived(p: Protocol) -> dict[str, float]:
 def capture_times_s(r: Record, capture_cycle_s: float = 0.0) -> NDArray[np.float64]:
     """Capture times after the tilt, s: log- or linearly spaced from ``first_s`` to the
     duration, never closer than ``min_interval_s`` (absent: the camera's ``capture_cycle_s``;
-    early log captures are pushed later)."""
+    early log captures are pushed later), with the record's bursts in place of the
+    schedule's captures that fall within their spans (a burst faster than that spacing is
+    stretched to it)."""
     spacing_s = capture_cycle_s if r.min_interval_s is None else r.min_interval_s
+    t = _schedule_s(r, spacing_s)
+    if not r.bursts:
+        return t
+    for b in r.bursts:
+        t = t[(t < b.at_s - spacing_s) | (t > b.end_s + spacing_s)]
+    t = np.sort(np.concatenate([t, *(b.times_s() for b in r.bursts)]))
+    steps = np.arange(t.size) * spacing_s
+    return np.asarray(np.maximum.accumulate(t - steps) + steps, dtype=np.float64)
+
+
+def _schedule_s(r: Record, spacing_s: float) -> NDArray[np.float64]:
+    """The schedule's capture times without bursts, s."""
     if r.schedule == "dense-then-log":
         return dense_then_log_s(r.first_s, r.duration_s, r.frames, spacing_s)
     if r.schedule == "log":

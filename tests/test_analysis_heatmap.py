@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from labctl.analysis.heatmap import heat_map, select_pairs
+from labctl.analysis.heatmap import burst_pairs, heat_map, select_pairs
 from labctl.analysis.runs import analyze_avalanche
 from labctl.protocol import load_protocol
 from labctl.store import Avalanche, DrumGeometry
@@ -134,3 +134,25 @@ def test_an_avalanche_with_too_few_frames_gives_reasons_not_errors() -> None:
     assert "at least two frames" in result.heatmap_problem
     assert all(d.onset is None and "at least 8" in d.problem for d in result.drums)
     assert all(not d.accepted and "no fit" in d.flags[0] for d in result.drums)
+
+
+def test_burst_pairs_are_the_bursts_consecutive_frames() -> None:
+    # A log schedule with a burst of 6 frames 1.5 s apart at 300 s (captured ~0.1 s late).
+    times = np.array([10.0, 100.0, 250.0, 300.1, 301.6, 303.1, 304.6, 306.1, 307.6, 400.0])
+    assert burst_pairs(times, 300.0, 6, 1.5) == [(3, 4), (4, 5), (5, 6), (6, 7), (7, 8)]
+    assert burst_pairs(times, 1000.0, 6, 1.5) == []
+
+
+def test_the_heat_map_of_a_burst_uses_its_pairs_only() -> None:
+    times = np.array([5.0, 40.0, 41.0, 42.0, 43.0, 44.0, 120.0])
+    av, theta = synthetic_avalanche(times)
+    pairs = burst_pairs(times, 40.0, 5, 1.0)
+    hm = heat_map(av, theta, 5.0, 100.0, 2.68, pairs=pairs)
+    assert hm.n_pairs == 4 and hm.lag_min_s == pytest.approx(1.0) and hm.t_from_s == 40.0
+    assert hm.t_to_s == 44.0
+    # The moving layer: a band of about BAND_PX, with an interval over the drums.
+    lo, hi = hm.band_beads_ci95
+    assert lo <= hm.band_beads * 1.5 and hi >= hm.band_beads / 1.5
+    assert hm.top_dn > 2 * hm.deep_dn
+    with pytest.raises(ValueError, match="no frame pairs"):
+        heat_map(av, theta, 5.0, 100.0, 2.68, pairs=[])

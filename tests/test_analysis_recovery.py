@@ -34,8 +34,9 @@ DIAMETERS_UM["silica-1.55um"] = (1.55, 0.05)
 
 
 def times() -> np.ndarray:
+    """The capture times of a log record at a camera cycle of 0.5 s."""
     rec = Record(duration_s=DURATION_S, frames=FRAMES, schedule="log")
-    return capture_times_s(rec)
+    return capture_times_s(rec, 0.5)
 
 
 def simulate(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,9 @@ def test_every_shipped_protocol_is_valid() -> None:
         lp = proto.load_protocol(path)
         p = lp.protocol
         assert p.batch.name == path.stem
-        assert p.tilt.angles_deg == [15.0]
+        # Above θ_c: 8° in water, 15° in NaCl, where the experiment compares at 30°.
+        assert p.tilt.angles_deg == ([30.0] if p.batch.salt_mol_l else [15.0])
+        assert p.tilt.angles_deg[0] > p.theta_c_deg
         assert p.record.duration_s == 48 * 3600
         assert p.record.schedule == "dense-then-log"
         assert p.record.min_interval_s is None  # as dense as the camera allows
@@ -232,3 +235,41 @@ def test_schedules_are_increasing_and_bounded(
     # Bounded by the record: nothing before the first capture time or after the duration
     # (frames · gap ≤ 500 s here, far less than any duration drawn).
     assert t.min() >= first and t.max() <= duration * (1 + 1e-12), (t.min(), t.max())
+
+
+def test_bursts_join_the_schedule_at_the_cameras_cycle_or_slower() -> None:
+    base = proto.load_protocol(ROOT / "protocols/silica-2.68um.toml")
+    burst = "record.bursts=[{at_s = 300.0, frames = 40, interval_s = 1.5}]"
+    p = proto.load_protocol(ROOT / "protocols/silica-2.68um.toml", [burst]).protocol
+    cycle = 0.5  # the camera's capture cycle
+    t = proto.capture_times_s(p.record, cycle)
+    b = 300.0 + 1.5 * np.arange(40)
+    assert np.all(np.isin(b, t))  # every burst capture is in the schedule
+    inside = (t >= 300.0 - cycle) & (t <= b[-1] + cycle)
+    assert np.array_equal(t[inside], b)  # and nothing else within its span
+    assert np.all(np.diff(t) >= cycle - 1e-9)
+    plain = proto.capture_times_s(base.protocol.record, cycle)
+    outside = (plain < 300.0 - cycle) | (plain > b[-1] + cycle)
+    assert t.size == int(outside.sum()) + 40
+    # The run file's protocol text (re-serialised with the override) reads back the same.
+    text = proto.load_protocol(ROOT / "protocols/silica-2.68um.toml", [burst]).text
+    assert proto.validate_data("x", tomllib.loads(text))[0] == p
+
+
+@pytest.mark.parametrize(
+    ("burst", "field"),
+    [
+        ("[{at_s = 300.0, frames = 10, interval_s = 0.2}]", "record.bursts[0].interval_s"),
+        ("[{at_s = 172000.0, frames = 1000, interval_s = 1.0}]", "record.bursts[0].frames"),
+        (
+            "[{at_s = 300.0, frames = 10, interval_s = 1.0}, "
+            "{at_s = 305.0, frames = 3, interval_s = 1.0}]",
+            "record.bursts[1].at_s",
+        ),
+    ],
+)
+def test_bad_bursts_are_named(burst: str, field: str) -> None:
+    with pytest.raises(InvalidFileError) as exc:
+        sets = ["record.min_interval_s=0.5", f"record.bursts={burst}"]
+        proto.load_protocol(ROOT / "protocols/silica-2.68um.toml", sets)
+    assert [p.field for p in exc.value.problems] == [field]

@@ -103,6 +103,7 @@ def _heatmap_json(av: AvalancheResult) -> dict[str, Any] | None:
         "top_dn": _num(hm.top_dn),
         "deep_dn": _num(hm.deep_dn),
         "band_beads": _num(hm.band_beads),
+        "band_beads_ci95": [_num(hm.band_beads_ci95[0]), _num(hm.band_beads_ci95[1])],
         "bead_px": _num(hm.bead_px),
         "registration_score": _num(hm.registration_score),
     }
@@ -211,7 +212,14 @@ def format_table(analysis: Analysis) -> str:
                     notes.append(f"{name}: drum {d.drum}: {d.problem}")
             hm = av.heatmap
             if hm is not None:
-                band = f"{hm.band_beads:.1f} beads" if math.isfinite(hm.band_beads) else "none"
+                lo, hi = hm.band_beads_ci95
+                band = (
+                    f"{hm.band_beads:.1f} beads (95 % {lo:.1f}–{hi:.1f})"
+                    if math.isfinite(hm.band_beads) and math.isfinite(lo)
+                    else f"{hm.band_beads:.1f} beads"
+                    if math.isfinite(hm.band_beads)
+                    else "none"
+                )
                 lag = f"{hm.lag_min_s:.3g}"
                 if hm.lag_max_s > 1.001 * hm.lag_min_s:
                     lag += f"–{hm.lag_max_s:.3g}"

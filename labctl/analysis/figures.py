@@ -298,11 +298,14 @@ def batches_figure(analysis: Analysis) -> Figure:
 
 
 def model_figure(analysis: Analysis) -> Figure:
-    """The creep law from θ_c at the joint α against log(t/τ) per batch (Fig. 4b)."""
+    """The creep law from θ_c at the joint α against log(t/τ) per batch (Fig. 4b).
+
+    The measured curves are drawn where the batch's τ is measured (the creep fit's, else
+    the one from the time to flat), time counted from the onset."""
     fig = _figure(6.4, 4.4)
     ax = fig.subplots()
     alpha = analysis.alpha_model
-    entries = [(r, av) for r, av in _by_pe(analysis) if av.theta_c.n and math.isfinite(av.tau.mean)]
+    entries = [(r, av) for r, av in _by_pe(analysis) if av.theta_c.n]
     x = np.geomspace(1e-3, 1e6, 300)
     for k, (r, av) in enumerate(entries):
         colour = _colour(k, len(entries))
@@ -310,23 +313,22 @@ def model_figure(analysis: Analysis) -> Figure:
             m = physics.PileModel(
                 alpha=alpha, peclet=r.peclet, theta_c_rad=math.radians(av.theta_c.mean), tau_s=1.0
             )
-            ax.plot(x, np.degrees(m.creep_rad(x, m.theta_c_rad)), "-", color=colour, lw=1.3)
+            curve = np.degrees(m.creep_rad(x, m.theta_c_rad))
+            ax.plot(x, curve, "-", color=colour, lw=1.3, label=f"model, Pe {r.peclet:.3g}")
+        tau = av.tau.mean if math.isfinite(av.tau.mean) else av.tau_flat.mean
+        if not math.isfinite(tau):
+            continue
         t, th = _mean_curve(av)
         t_c = av.fast_phase_s.mean if math.isfinite(av.fast_phase_s.mean) else 0.0
         after = t > t_c
-        ax.plot(
-            (t[after] - t_c) / av.tau.mean,
-            th[after],
-            ".",
-            ms=2.5,
-            color=colour,
-            label=f"{_label(r, av)}: τ = {av.tau.mean:.3g} s",
-        )
+        label = f"{_label(r, av)}: τ = {tau:.3g} s"
+        ax.plot((t[after] - t_c) / tau, th[after], ".", ms=2.5, color=colour, label=label)
     ax.set_xscale("log")
     ax.set_xlabel("(t − t_c) / τ")
     ax.set_ylabel("θ (deg)")
     ax.grid(True, which="major", alpha=0.3)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     what = f"α = {alpha:.3g}" if alpha is not None else "no joint α"
     ax.set_title(f"Creep law from θ_c ({what}, lines) and the measured creep (dots)", fontsize=10)
     return fig

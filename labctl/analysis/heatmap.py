@@ -114,6 +114,15 @@ class HeatMap:
         return float(np.nanmean([d.deep_dn for d in self.drums]))
 
     @property
+    def band_beads_ci95(self) -> tuple[float, float]:
+        """95 % interval of the drums' mean active-band width, bead diameters (Student t
+        over the drums that show a band; NaN with fewer than two)."""
+        from labctl.analysis.alpha import robust_summary
+
+        s = robust_summary([d.band_px / self.bead_px for d in self.drums], z=math.inf)
+        return s.ci95
+
+    @property
     def band_beads(self) -> float:
         """Median width of the active surface band over the drums, bead diameters (NaN
         when no drum shows one)."""
@@ -148,6 +157,22 @@ def _decode_all(av: Avalanche, indices: Sequence[int]) -> dict[int, NDArray[np.u
     with ThreadPoolExecutor(max_workers=workers) as pool:
         images = list(pool.map(decode_grey, [data for _, data in raw]))
     return {k: im for (k, _), im in zip(raw, images, strict=True)}
+
+
+def burst_pairs(
+    time_s: NDArray[np.float64], at_s: float, frames: int, interval_s: float
+) -> list[tuple[int, int]]:
+    """Consecutive frame pairs (i, i + 1) of a burst: frames from its first capture time to
+    one interval after its last (captures run late by the camera's latency), at most two
+    intervals apart."""
+    t = np.asarray(time_s, dtype=np.float64)
+    end = at_s + frames * interval_s
+    inside = np.flatnonzero((t >= at_s - 0.5 * interval_s) & (t <= end))
+    return [
+        (int(i), int(i) + 1)
+        for i in inside[:-1]
+        if i + 1 in inside and t[i + 1] - t[i] <= 2.0 * interval_s
+    ]
 
 
 def select_pairs(
@@ -347,18 +372,23 @@ def heat_map(
     top_beads: float = 3.0,
     deep_beads: float = 6.0,
     drums: Sequence[int] | None = None,
+    pairs: Sequence[tuple[int, int]] | None = None,
 ) -> HeatMap:
     """Heat maps of one avalanche's drums from its stored frames.
 
     ``theta_deg`` (n, drums) the θ to use (quality-filtered, NaN elsewhere), degrees;
     ``t_from_s`` the window start (s since the tilt ended); ``drum_diameter_um`` and
     ``bead_diameter_um`` from the protocol, µm; ``drums`` which drums (0-based; all by
-    default). Raises ``ValueError`` with fewer than two frames and
+    default); ``pairs`` the frame pairs to use (e.g. a burst's, :func:`burst_pairs`) instead
+    of those the window selects. Raises ``ValueError`` with fewer than two frames and
     :class:`~labctl.store.RunFileError` when a frame cannot be read.
     """
     if av.n_frames < 2:
         raise ValueError(f"{av.name}: a heat map needs at least two frames")
-    pairs = select_pairs(av.time_s, t_from_s, window_s, max_lag_s, min_pairs)
+    if pairs is None:
+        pairs = select_pairs(av.time_s, t_from_s, window_s, max_lag_s, min_pairs)
+    if not pairs:
+        raise ValueError(f"{av.name}: no frame pairs for a heat map")
     used = sorted({k for p in pairs for k in p})
     # Integer sums of grey levels and of squared differences are exact, so this equals the
     # sums in floating point; it is several times faster on full frames. Frames are decoded

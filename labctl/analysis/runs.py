@@ -61,7 +61,7 @@ from labctl.analysis.alpha import (
     tau_from_flat,
 )
 from labctl.analysis.fits import TwoRegimeFit, two_regime_fit
-from labctl.analysis.heatmap import HeatMap, heat_map
+from labctl.analysis.heatmap import HeatMap, burst_pairs, heat_map
 from labctl.analysis.onset import OnsetFit, creep_onset_fit
 from labctl.errors import UserError
 from labctl.protocol import Protocol, validate_data
@@ -405,6 +405,13 @@ def analyze_avalanche(
     t = result.time_s
     onset_times = [d.onset.t_c_s for d in result.accepted if d.onset and d.onset.fast_regime_seen]
     start = float(np.median(onset_times)) if onset_times else float(t[0]) if t.size else 0.0
+    # The experiment's maps: pairs of a burst of close frames during the creep (the first
+    # burst after the fast phase), else consecutive frames in a window after the onset.
+    bursts = [b for b in proto.record.bursts if b.at_s >= start]
+    pairs = None
+    if bursts:
+        b = min(bursts, key=lambda x: x.at_s)
+        pairs = burst_pairs(t, b.at_s, b.frames, b.interval_s)
     try:
         hm = heat_map(
             av,
@@ -414,6 +421,7 @@ def analyze_avalanche(
             proto.batch.diameter_um,
             HEATMAP_WINDOW_S,
             HEATMAP_MAX_LAG_S,
+            pairs=pairs,
         )
     except (ValueError, OSError) as exc:
         return dataclasses.replace(result, heatmap_problem=str(exc))
