@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -108,16 +109,18 @@ def bench_variant(out: Path, variant: str, reuse: bool, figures: Path | None) ->
     paths = make_runs(out, variant, reuse)
     runs: dict[str, RunResult] = {}
     seconds: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     for b, p in paths.items():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         runs[b] = analyze_run(str(p))
         seconds[b] = time.perf_counter() - t0
+        cpu[b] = time.process_time() - c0
     water = combine([runs[b] for b in WATER])
     truth = {b: world_truth(paths[b], runs[b]) for b in runs}
     head = (
         f"{'batch':<19} {'Pe':>5} {'θ_c':>6} {'[95 %]':>15} {'world':>6} {'α paper':>7} "
         f"{'[95 %]':>14} {'α creep':>7} {'world':>6} {'τ fit':>6} {'τ flat':>6} {'world':>6} "
-        f"{'fast':>5} {'world':>5} {'drums':>5} {'s':>4}"
+        f"{'fast':>5} {'world':>5} {'drums':>5} {'cpu':>4}"
     )
     print(head)
     print("-" * len(head))
@@ -134,7 +137,7 @@ def bench_variant(out: Path, variant: str, reuse: bool, figures: Path | None) ->
             f"{fmt(ac.value if ac else None, '.3f'):>7} {w['alpha']:>6.3f} "
             f"{fmt(av.tau.mean, '.0f'):>6} {fmt(av.tau_flat.mean, '.0f'):>6} {w['tau']:>6.0f} "
             f"{fmt(av.fast_phase_s.mean, '.1f'):>5} {w['fast']:>5.1f} "
-            f"{len(av.accepted):>2}/{len(av.drums):<2} {seconds[b]:>4.1f}"
+            f"{len(av.accepted):>2}/{len(av.drums):<2} {cpu[b]:>4.1f}"
         )
         if av.alpha_problem:
             print(f"{'':<19}   left out of the joint α: {av.alpha_problem}")
@@ -151,11 +154,67 @@ def bench_variant(out: Path, variant: str, reuse: bool, figures: Path | None) ->
         )
     print(
         f"analysis time per run: {np.mean(list(seconds.values())):.2f} s mean, "
-        f"{max(seconds.values()):.2f} s max (400 frames × 12 drums, heat map included)"
+        f"{max(seconds.values()):.2f} s max wall clock; CPU {np.mean(list(cpu.values())):.2f} s "
+        f"mean, {max(cpu.values()):.2f} s max (400 frames × 12 drums, heat map included; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)"
     )
     if figures is not None:
         written = write_figures(combine(list(runs.values())), figures)
         print(f"figures: {', '.join(str(p) for p in written)}")
+
+
+SERIES_BATCH = "silica-2.68um"
+SERIES_DEG = [10.0, 15.0, 20.0, 30.0, 45.0, 50.0]
+SERIES_SETS = [
+    "record.duration_s=21600.0",
+    "record.frames=250",
+    "record.bursts=[{at_s = 40.0, frames = 40, interval_s = 1.5}]",
+]
+"""The θ_start series: one run of six avalanches, 6 h records of 250 frames each, with a
+burst of 40 frames 1.5 s apart from 40 s (the experiment's displacement maps)."""
+
+
+def bench_series(out: Path, reuse: bool, figures: Path | None) -> None:
+    """A θ_start series 10°–50° of one sample: creep slope and θ_c per θ_start."""
+    folder = out / "series"
+    found = sorted(folder.glob("*.h5")) if folder.is_dir() else []
+    if not (reuse and found):
+        angles = "[" + ", ".join(f"{a:g}" for a in SERIES_DEG) + "]"
+        sets = [*SERIES_SETS, f"tilt.theta_start_deg={angles}"]
+        argv = ["run", str(ROOT / "protocols" / f"{SERIES_BATCH}.toml"), "--out", str(folder)]
+        argv += ["--seed", "7", *[x for kv in sets for x in ("--set", kv)]]
+        if main(argv, io.StringIO()) != 0:
+            raise SystemExit("the series run failed")
+        found = sorted(folder.glob("*.h5"))
+    run = analyze_run(str(found[-1]))
+    truth = world_truth(found[-1], run)
+    print(f"\n== θ_start series of {SERIES_BATCH} (6 h records); world θ_c {truth['theta_c']:.2f}°")
+    print(f"{'θ_start':>7} {'slope (°/dec)':>15} {'[95 %]':>17} {'θ_c':>6} {'[95 %]':>15} drums")
+    for av in run.avalanches:
+        s, th = av.slope, av.theta_c
+        print(
+            f"{av.theta_start_deg:>7g} {s.mean:>15.3f} {interval(*s.ci95, '.3f'):>17} "
+            f"{th.mean:>6.2f} {interval(*th.ci95, '.2f'):>15} {len(av.accepted)}/{len(av.drums)}"
+        )
+    for av in run.avalanches:
+        hm = av.heatmap
+        if hm is not None:
+            lo, hi = hm.band_beads_ci95
+            print(
+                f"heat map of θ_start {av.theta_start_deg:g}°: {hm.n_pairs} pairs "
+                f"{hm.lag_min_s:.2g}–{hm.lag_max_s:.2g} s apart from {hm.t_from_s:.3g} s: "
+                f"flowing layer {hm.band_beads:.2f} bead diameters (95 % {lo:.2f}–{hi:.2f})"
+            )
+    if figures is not None:
+        from labctl.analysis.figures import heatmap_figure, save_png, theta_start_figure
+
+        figures.mkdir(parents=True, exist_ok=True)
+        fig = theta_start_figure(combine([run]))
+        if fig is not None:
+            save_png(fig, figures / "analysis-theta-start.png")
+        av = next(a for a in run.avalanches if a.theta_start_deg == 15.0)
+        save_png(heatmap_figure(run, av), figures / "analysis-heatmap-burst.png")
+        print(f"figures: {figures / 'analysis-theta-start.png'}, analysis-heatmap-burst.png")
 
 
 def main_bench() -> None:
@@ -164,12 +223,15 @@ def main_bench() -> None:
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--reuse", action="store_true")
     parser.add_argument("--figures", type=Path, default=None)
+    parser.add_argument("--series", action="store_true", help="also the θ_start series")
     args = parser.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="labctl-analysis-"))
     try:
         print(f"runs in {out}")
         for k, variant in enumerate(args.variant or ["default"]):
             bench_variant(out, variant, args.reuse, args.figures if k == 0 else None)
+        if args.series:
+            bench_series(out, args.reuse, args.figures)
     finally:
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)

@@ -104,7 +104,7 @@ def theta_figure(analysis: Analysis) -> Figure:
         if rep is not None:
             onset = av.drums[rep].onset
             assert onset is not None
-            tf = np.geomspace(float(t[good_t][0]), float(t[-1]), 300)
+            tf = np.geomspace(max(float(t[good_t][0]), onset.fit_from_s), float(t[-1]), 300)
             ax.plot(tf, onset.curve_deg(tf), "k--", lw=1.3, label=f"fit, drum {rep + 1}")
             ax.legend(loc="lower left", fontsize=8)
         ax.set_xscale("log")
@@ -158,8 +158,8 @@ def _regimes_panel(ax: Axes, run: RunResult, av: AvalancheResult) -> None:
     good = np.isfinite(th) & (t > 0)
     ax.plot(t[good], th[good], ".", ms=2.5, color="0.45", label=f"drum {drum.drum}")
     t_lo, t_hi = float(t[good][0]), float(t[good][-1])
-    if onset.fast_regime_seen and onset.t_c_s > t_lo:
-        tf = np.geomspace(t_lo, onset.t_c_s, 100)
+    if onset.fast_regime_seen and onset.t_c_s > max(t_lo, onset.fit_from_s):
+        tf = np.geomspace(max(t_lo, onset.fit_from_s), onset.t_c_s, 100)
         ax.plot(tf, onset.curve_deg(tf), "-", color="tab:red", lw=1.6, label="fast avalanche")
     tc = np.geomspace(max(onset.t_c_s, t_lo), t_hi, 300)
     ax.plot(tc, onset.curve_deg(tc), "-", color="tab:blue", lw=1.6, label="creep law")
@@ -468,6 +468,9 @@ def heatmap_figure(run: RunResult, av: AvalancheResult) -> Figure:
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(True, alpha=0.3)
     band = f"{hm.band_beads:.1f} beads" if math.isfinite(hm.band_beads) else "none"
+    lo, hi = hm.band_beads_ci95
+    if math.isfinite(lo) and math.isfinite(hi):
+        band += f" (95 % interval of the mean {lo:.1f}–{hi:.1f})"
     lag = f"{hm.lag_min_s:.3g}"
     if hm.lag_max_s > 1.001 * hm.lag_min_s:
         lag += f"–{hm.lag_max_s:.3g}"

@@ -114,6 +114,8 @@ class OnsetFit:
     shared_laws: bool
     sign: float
     fast_rate_rad_s: float = math.nan
+    fit_from_s: float = 0.0
+    """Time of the first point fitted, s (earlier frames of a steep tilt are left out)."""
 
     def curve_deg(self, t_s: ArrayLike) -> FloatArray:
         """The fitted θ(t), degrees (signed like the data), at times ``t_s`` (s, ≥ 0)."""
@@ -576,6 +578,7 @@ def _fit_curve(
         shared_laws=laws.tau_fast_s is not None or laws.tau_s is not None,
         sign=sign,
         fast_rate_rad_s=math.exp(float(best[5])) if seen else math.nan,
+        fit_from_s=float(t[0]),
     )
     return _CurveFit(fit, s2, sse_best / (s2 if s2_given is None else s2_given))
 
