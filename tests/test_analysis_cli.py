@@ -22,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "record.frames=40", "--set", "record.duration_s=20000"]
 BATCHES = ("silica-2.68um", "silica-4.40um")
 BURST_BATCH = "silica-2.68um"
-BURST = ["--set", "record.bursts=[{at_s = 40.0, frames = 8, interval_s = 1.0}]"]
-"""The 2.68 µm run also takes a burst of 8 frames 1 s apart at 40 s (creep), for its heat map."""
+BURST = ["--set", "record.bursts=[{at_s = 40.0, frames = 8, interval_s = 1.5}]"]
+"""The 2.68 µm run also takes a burst of 8 frames 1.5 s apart (the simulated D7100's cycle)
+at 40 s (creep), for its heat map."""
 
 
 @pytest.fixture(scope="module")
@@ -80,9 +81,9 @@ def test_results_agree_with_the_simulated_world(runs: list[str], analysis: Analy
         hm = av.heatmap
         assert hm is not None and hm.registration_score > 5
         assert hm.top_dn > 1.05 * hm.deep_dn
-        if run.batch == BURST_BATCH:  # the map of the burst: its 7 pairs, 1 s apart
-            assert hm.n_pairs == 7 and 40.0 <= hm.t_from_s < hm.t_to_s < 50.0
-            assert hm.lag_max_s < 1.5 and hm.top_dn > 1.15 * hm.deep_dn
+        if run.batch == BURST_BATCH:  # the map of the burst: its 7 pairs, 1.5 s apart
+            assert hm.n_pairs == 7 and 40.0 <= hm.t_from_s < hm.t_to_s < 52.0
+            assert hm.lag_max_s < 2.0 and hm.top_dn > 1.15 * hm.deep_dn
         assert hm.band_beads < 4
     fit = analysis.alpha
     assert fit is not None and fit.n_batches == 2

@@ -162,17 +162,16 @@ def _decode_all(av: Avalanche, indices: Sequence[int]) -> dict[int, NDArray[np.u
 def burst_pairs(
     time_s: NDArray[np.float64], at_s: float, frames: int, interval_s: float
 ) -> list[tuple[int, int]]:
-    """Consecutive frame pairs (i, i + 1) of a burst: frames from its first capture time to
-    one interval after its last (captures run late by the camera's latency), at most two
-    intervals apart."""
+    """Consecutive frame pairs (i, i + 1) of a burst: the ``frames`` frames from its first
+    capture (a camera slower than ``interval_s`` stretches the burst, so frames are counted,
+    not a time span), pairs at most twice the burst's spacing apart."""
     t = np.asarray(time_s, dtype=np.float64)
-    end = at_s + frames * interval_s
-    inside = np.flatnonzero((t >= at_s - 0.5 * interval_s) & (t <= end))
-    return [
-        (int(i), int(i) + 1)
-        for i in inside[:-1]
-        if i + 1 in inside and t[i + 1] - t[i] <= 2.0 * interval_s
-    ]
+    first = int(np.searchsorted(t, at_s - 0.5 * interval_s))
+    inside = np.arange(first, min(first + frames, t.size))
+    if inside.size < 2:
+        return []
+    lag = max(interval_s, float(np.median(np.diff(t[inside]))))
+    return [(int(i), int(i) + 1) for i in inside[:-1] if t[i + 1] - t[i] <= 2.0 * lag]
 
 
 def select_pairs(
