@@ -605,7 +605,8 @@ class C867Stage(Stage):
     def reference(self, timeout_s: float = 60.0) -> None:
         """``FRF <axis>``, then poll ``FRF? <axis>`` on the clock until it reads 1.
 
-        On timeout the axis is stopped and :class:`StageTimeoutError` raised.
+        On timeout the axis is stopped and :class:`StageTimeoutError` raised; a stop
+        meanwhile ends the wait with :class:`StageError`.
         """
         ax = self.axis
         with self._lock:
@@ -613,12 +614,8 @@ class C867Stage(Stage):
                 raise ServoOffError("cannot reference with the servo off (switch it on)", code=5)
             self._call(f"FRF {ax}", lambda: self._device().FRF(ax), idempotent=False)
             self._referenced_known = False
-        try:
-            self.motion.wait_until(self.is_referenced, self.clock, timeout_s, "referencing (FRF)")
-        except StageTimeoutError:
-            with contextlib.suppress(StageError):
-                self.stop()
-            raise
+            stops = self._stop_count
+        self._wait_referenced(timeout_s, stops)
 
     def is_referenced(self) -> bool:
         """``FRF? <axis>``."""
@@ -661,6 +658,7 @@ class C867Stage(Stage):
                     self._call("#24", lambda: self._device().StopAll(noraise=True))
                 except StageError as second:
                     raise second from first
+            self._count_stop()
 
     # -- motion --------------------------------------------------------------------------
     def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:

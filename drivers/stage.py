@@ -12,6 +12,7 @@ towards the right of the image: θ > 0).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
@@ -210,6 +211,8 @@ class Stage(ABC):
         self.clock = clock
         self.motion = motion if motion is not None else MotionLogic(limits)
         self._last_move: tuple[float, float] | None = None  # (distance_deg, speed_deg_s)
+        self._stops = 0
+        """Stops sent so far (:meth:`_count_stop`); a reference wait ends on a new one."""
 
     # -- lifecycle ---------------------------------------------------------------------
     @abstractmethod
@@ -283,6 +286,35 @@ class Stage(ABC):
     @abstractmethod
     def _start_move(self, target_deg: float, speed_deg_s: float) -> None:
         """Send the validated velocity and absolute target to the device."""
+
+    def _count_stop(self) -> None:
+        """Backends call this once their :meth:`stop` went out, under their link lock."""
+        self._stops += 1
+
+    @property
+    def _stop_count(self) -> int:
+        """Stops sent so far; a backend reads it under its link lock as it starts a
+        reference move, and hands it to :meth:`_wait_referenced`."""
+        return self._stops
+
+    def _wait_referenced(self, timeout_s: float, stops_at_start: int) -> None:
+        """After a backend started the reference move: poll :meth:`is_referenced` on the
+        clock until it reads true. A stop sent after the start (Ctrl-C, ``stage stop``)
+        aborts the reference move, so the wait ends at the next poll with
+        :class:`StageError`; a timeout stops the axis and raises
+        :class:`StageTimeoutError`."""
+
+        def done() -> bool:
+            if self._stops != stops_at_start:
+                raise StageError("the reference move was stopped before the axis was referenced")
+            return self.is_referenced()
+
+        try:
+            self.motion.wait_until(done, self.clock, timeout_s, "referencing (FRF)")
+        except StageTimeoutError:
+            with contextlib.suppress(StageError):
+                self.stop()
+            raise
 
     def _prepare_axis(self) -> None:  # noqa: B027 - a hook; most backends need nothing
         """Backend settings :meth:`make_ready` applies before the servo goes on; they must

@@ -28,7 +28,6 @@ from drivers.errors import (
     ServoOffError,
     SpeedLimitError,
     StageConnectionError,
-    StageTimeoutError,
 )
 from drivers.stage import MotionLogic, Stage, StageIdentity, StageLimits
 from labctl.clock import Clock
@@ -201,8 +200,9 @@ class SimStage(Stage):
     def reference(self, timeout_s: float = 60.0) -> None:
         """Reference (FRF): takes ``reference_duration_s`` on the clock, then position = 0.
 
-        Raises :class:`ServoOffError` (code 5) with the servo off and
-        :class:`StageTimeoutError` if ``timeout_s`` is shorter than the reference move.
+        Raises :class:`ServoOffError` (code 5) with the servo off,
+        :class:`StageTimeoutError` if ``timeout_s`` is shorter than the reference move, and
+        :class:`StageError` when a stop aborts it.
         """
         with self._lock:
             self._check("FRF")
@@ -212,11 +212,8 @@ class SimStage(Stage):
                 raise ServoOffError(
                     f"cannot reference with the servo off (GCS {refused.code})", code=refused.code
                 ) from None
-        try:
-            self.motion.wait_until(self.is_referenced, self.clock, timeout_s, "referencing")
-        except StageTimeoutError:
-            self.stop()
-            raise
+            stops = self._stop_count
+        self._wait_referenced(timeout_s, stops)
 
     def is_referenced(self) -> bool:
         with self._lock:
@@ -257,6 +254,7 @@ class SimStage(Stage):
             self._check("HLT")
             self.model.halt()
             self.model.take_error()  # error 10 acknowledges the halt, as the driver reads it
+            self._count_stop()
 
     def _start_move(self, target_deg: float, speed_deg_s: float) -> None:
         with self._lock:

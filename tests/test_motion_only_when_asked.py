@@ -164,3 +164,72 @@ def test_a_stop_asked_for_while_a_run_announces_the_reference_move_prevents_it()
     assert notes and "running the reference move" in notes[0]
     kinds = [kind for _, kind, _ in stage.log]
     assert "reference" not in kinds and "move" not in kinds and "stop" in kinds
+
+
+def test_a_stop_during_the_reference_move_of_a_run_ends_it_as_interrupted() -> None:
+    import threading
+
+    from test_engine import PROTOCOL as ENGINE_PROTOCOL
+    from test_engine import FakeCamera, FakeMeter, ListRecorder, StepLog
+
+    from drivers.errors import StageError
+    from labctl.clock import ScaledClock
+    from labctl.engine import Engine, EngineOptions, Interrupted
+    from labctl.protocol import load_protocol
+
+    clock = ScaledClock(1.0)
+    stage = SimStage(clock, reference_duration_s=30.0)  # shorter than the 60 s timeout
+    loaded = load_protocol(ENGINE_PROTOCOL, ["record.frames=5"])
+    camera = FakeCamera(clock, stage, None)
+    meter, recorder, reporter = FakeMeter(clock), ListRecorder(), StepLog()
+    options = EngineOptions(queue_size=4)
+    engine = Engine(loaded, stage, camera, clock, meter, recorder, reporter, options)
+
+    def ctrl_c_while_referencing() -> None:
+        for _ in range(500):
+            try:
+                if stage.is_referencing():
+                    break
+            except StageError:
+                pass  # not connected yet
+            threading.Event().wait(0.01)
+        engine.interrupt("SIGINT")
+
+    operator = threading.Thread(target=ctrl_c_while_referencing)
+    operator.start()
+    try:
+        with pytest.raises(Interrupted) as interrupted:
+            engine.run()
+    finally:
+        operator.join()
+    # Ended by the stop at the next poll, not by the reference timeout 60 s later.
+    cause = interrupted.value.__context__
+    assert isinstance(cause, StageError) and "reference move was stopped" in str(cause)
+    assert engine.wait_halted(5.0)
+    assert not stage.is_referencing() and not stage.is_referenced()
+    assert not stage.is_moving()
+
+
+def test_a_stop_aborts_the_c867_reference_wait_at_the_next_poll() -> None:
+    import threading
+
+    from drivers.errors import StageError
+
+    with C867Emulator(WallClock(), config=C867Config(reference_duration_s=5.0)) as em:
+        stage = C867Stage(em.start_pty(), clock=WallClock(), reply_timeout_s=0.5)
+        with stage:
+            mark = em.log_mark()
+
+            def stop_while_referencing() -> None:
+                em.wait_for(lambda log: any(e.text == "FRF 1" for e in log[mark:]), 5.0)
+                stage.stop()
+
+            stopper = threading.Thread(target=stop_while_referencing)
+            stopper.start()
+            try:
+                with pytest.raises(StageError, match="reference move was stopped"):
+                    stage.make_ready()
+            finally:
+                stopper.join()
+            assert "HLT 1" in em.received(mark)
+            assert not em.controller.referencing and not em.controller.referenced

@@ -86,8 +86,13 @@ class StagePolicy:
     def make_ready(self, announce: Callable[[str], None]) -> None:
         """Servo on and reference if needed (:meth:`Stage.make_ready
         <drivers.stage.Stage.make_ready>`); ``announce`` hears of a reference move before
-        the stage turns."""
-        ready = self.stage.make_ready(notify=announce)
+        the stage turns. A reference move cut short by the operator's stop ends the run
+        as interrupted."""
+        try:
+            ready = self.stage.make_ready(notify=announce)
+        except StageError:
+            self.halt.checkpoint()  # an interrupt stopped it: say so, not the stage error
+            raise
         self._event(f"stage ready: {ready.describe()}")
 
     def move(self, target_deg: float, speed_deg_s: float | None) -> list[tuple[float, float]]:
