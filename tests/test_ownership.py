@@ -265,3 +265,42 @@ def test_the_owner_reports_the_stage_at_rest(tmp_path: Path) -> None:
     assert report.position_deg is not None and 60.0 < report.position_deg < 61.0
     assert not stage.is_moving() and stage.position_deg() == report.position_deg
     assert ownership.read_report(device) == report
+
+
+def test_a_run_that_owns_the_stage_reports_it_stopped_on_the_ctrl_c_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import signal
+    import threading
+
+    import labctl.runner as runner
+
+    # The simulated rig, owned as a real stage would be (the one lock a run of a real lab
+    # takes), so the whole signal path of labctl run runs here: SIGINT, the engine's halt,
+    # the report written for the `stage stop` that asked.
+    device = ownership.Device("stage", "stage-sim-owned", "sim")
+    monkeypatch.setattr(runner, "lab_devices", lambda lab: [device, None])
+    asked: list[float] = []
+
+    def stage_stop_asks() -> None:  # what `labctl stage stop` does, from another process
+        for _ in range(3000):
+            owner = ownership.owner_of(device)
+            if owner is not None and (tmp_path / "runs").exists():
+                break
+            threading.Event().wait(0.01)
+        threading.Event().wait(1.5)  # into the record
+        asked.append(ownership.wall_now_s())
+        os.kill(os.getpid(), signal.SIGINT)
+
+    asker = threading.Thread(target=stage_stop_asks)
+    asker.start()
+    try:
+        code = main(["run", PROTOCOL, "--sim", "--out", str(tmp_path / "runs")], out=io.StringIO())
+    finally:
+        asker.join()
+    assert code == 130, capsys.readouterr().err
+    report = ownership.read_report(device)
+    assert report is not None and report.pid == os.getpid() and report.ok
+    assert report.wall_time_s >= asked[0] and report.position_deg is not None
+    assert report.message == f"stopped at {report.position_deg:.4f} deg"
+    assert ownership.owner_of(device) is None  # released at the end of the run
