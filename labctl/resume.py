@@ -37,7 +37,7 @@ from labctl.progress import calibration_name, parse_utc, read_progress
 from labctl.protocol import LoadedProtocol, validate_data
 from labctl.recover import writer_alive_problem
 from labctl.rig import SimHistory, build_rig
-from labctl.runner import ResumeSpec, RunRequest, _run_on_rig
+from labctl.runner import ResumeSpec, RunRequest, run_on_rig
 from labctl.steps import Record, Step, Tilt, build_steps
 from labctl.store import open_run, run_dir_path
 
@@ -287,7 +287,7 @@ def resume(run_file: Path, lab_arg: str | None, reporter: Reporter, out: TextIO)
             file=out,
         )
         now_run_utc = stop.tilt_end_utc + dt.timedelta(seconds=since_tilt)
-        return _run_on_rig(
+        return run_on_rig(
             req,
             rig,
             run_file.stem,

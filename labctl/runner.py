@@ -96,7 +96,7 @@ class RunRequest:
 
 @dataclass(frozen=True)
 class ResumeSpec:
-    """How :func:`_run_on_rig` continues an interrupted run (see :mod:`labctl.resume`)."""
+    """How :func:`run_on_rig` continues an interrupted run (see :mod:`labctl.resume`)."""
 
     path: Path
     continue_avalanche: bool
@@ -358,7 +358,7 @@ def _run_claimed(
         through_drivers=req.through_drivers,
         time_scale=req.time_scale,
     )
-    return _run_on_rig(
+    return run_on_rig(
         req, rig, run_id, start, expected, reporter, out, meter_factory, on_end, stage_claim
     )
 
@@ -377,7 +377,7 @@ def check_output_folder(out_dir: Path) -> None:
         ) from None
 
 
-def _run_on_rig(
+def run_on_rig(
     req: RunRequest,
     rig: Rig,
     run_id: str,
