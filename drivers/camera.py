@@ -169,10 +169,11 @@ class Camera(ABC):
     def capture(self) -> Frame:
         """Take one picture and return it (download and delete from the camera included)."""
 
-    @abstractmethod
     def keep_awake(self) -> str:
         """A cheap read (the battery level) that keeps an idle body from falling asleep in a
-        long gap between captures; returns what was read, for the run file's events."""
+        long gap between captures; returns what was read, for the run file's events ("" by
+        default: a backend without a session that sleeps reads nothing)."""
+        return ""
 
     def pop_events(self) -> list[CameraEvent]:
         """Events since the last call, oldest first (none unless the backend has any)."""

@@ -112,9 +112,6 @@ class FakeCamera(Camera):
         self.settings = settings
         return settings
 
-    def keep_awake(self) -> str:
-        return "awake"
-
     def capture(self) -> Frame:
         self.n += 1
         if self.n in self.fail_at:

@@ -112,8 +112,9 @@ class CameraPolicy:
             if isinstance(exc, CameraDisconnectedError):
                 self._mark_lost()  # reconnected before the next capture
         else:
-            self._awake_reads += 1
-            self._awake_said = said
+            if said:  # "": the backend has nothing to keep awake
+                self._awake_reads += 1
+                self._awake_said = said
         finally:
             self.record_camera_events()
         self._last_used_s = self.clock.now_s()
