@@ -194,7 +194,8 @@ def resume(run_file: Path, lab_arg: str | None, reporter: Reporter, out: TextIO)
     loaded = _protocol(stop.protocol_text, run_file)
     lab = _lab(stop, lab_arg, run_file)
     p = loaded.protocol
-    steps = build_steps(p)
+    # The steps as the run built them: its record spaced by the lab camera's cycle.
+    steps = build_steps(p, capture_cycle_s=RigTiming.for_lab(lab.lab).capture_s)
     rest, tilt = remaining_steps(steps, stop)
     if not stop.record_done:
         cal_path = run_dir_path(run_file) / calibration_name(stop.avalanche)

@@ -22,7 +22,10 @@ import pytest
 from labctl import resume as resume_mod
 from labctl.cli import main
 from labctl.errors import UserError
+from labctl.lab import load_lab
+from labctl.plan import RigTiming, make_plan
 from labctl.progress import read_progress
+from labctl.protocol import validate_data
 from labctl.report import QuietReporter
 from labctl.store import open_run
 
@@ -56,6 +59,16 @@ def killed_run(out: Path, after_frames: int) -> Path:
     return run_file
 
 
+def planned_record_times(protocol_text: str) -> np.ndarray:
+    """When the plan of the simulated lab takes the record's frames, s after the tilt."""
+    import tomllib
+
+    p, problems = validate_data("protocol", tomllib.loads(protocol_text))
+    assert p is not None, problems
+    plan = make_plan(p, RigTiming.for_lab(load_lab("sim").lab), 1)
+    return np.asarray(plan.record_frame_times_s)
+
+
 @pytest.fixture(scope="module")
 def interrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return killed_run(tmp_path_factory.mktemp("killed") / "runs", 12)
@@ -80,6 +93,9 @@ def test_resume_finishes_the_record_into_the_same_file(interrupted: Path, tmp_pa
         assert np.array_equal(av.theta_deg[:kept], kept_theta, equal_nan=True)
         assert [av.frame(i) for i in range(kept)] == kept_frames
         assert np.all(np.diff(av.time_s) > 0)  # one time axis, from the original tilt
+        # The resumed captures keep the run's schedule (spaced by the lab camera's cycle).
+        planned = planned_record_times(run.protocol_text)
+        assert np.allclose(av.time_s[-10:], planned[-10:])
         messages = [(e.step, e.message) for e in run.events]
         i_resume = next(i for i, (step, _m) in enumerate(messages) if step == "resume")
         assert "no frame invented" in messages[i_resume][1]
