@@ -2,6 +2,10 @@
 
 Every command returns an exit code; a :class:`~labctl.errors.UserError` anywhere below
 becomes one line on stderr and exit 1 — a traceback is a bug.
+
+Why this module is long (about 700 lines): it is the one parser of every subcommand (so
+``--help`` and shell completion come from one place) with a thin handler per subcommand;
+the work of each command lives in its own module (runner, resume, doctor, serve, export …).
 """
 
 from __future__ import annotations

@@ -18,6 +18,11 @@ reduced copy of the latest recorded frame (see :mod:`labctl.progress`), so anoth
 can follow a run (or tell a dead run from one that waits) without opening the locked HDF5
 file; and, for rigs with an emulated C-867, the emulator's line log
 (``c867-emulator.jsonl``: every line received and sent, with clock and wall time).
+
+Why this module is long (about 700 lines): a run's lifecycle — checks, rig, run file,
+engine, signals, halt, close, notice, device logs — is one sequence in which every step must
+still end the run calmly when an earlier one failed, so it is kept in one place; the engine,
+the store, the rig and the progress file are modules of their own.
 """
 
 from __future__ import annotations
