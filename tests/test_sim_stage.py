@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from pathlib import Path
 
 import pytest
 from expected_motion import M660_ACCEL_DEG_S2, rest_to_rest_s
@@ -26,6 +27,8 @@ from simulators.c867_model import C867Config
 from simulators.faults import C867Faults, CommandFault, EventCounter, FaultSchedule
 from simulators.kinematics import AxisKinematics
 from simulators.sim_stage import SimStage
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _ready(
@@ -254,3 +257,28 @@ def test_fault_schedule_is_deterministic() -> None:
         FaultSchedule.on(0)
     c = EventCounter()
     assert [c.next("move"), c.next("move"), c.next("capture")] == [1, 2, 1]
+
+
+def test_the_lab_files_c867_faults_strike_the_simulated_stage(tmp_path: Path) -> None:
+    """[faults.c867] with stage backend sim reaches SimStage through the backend registry."""
+    from labctl.lab import load_lab
+    from labctl.protocol import load_protocol
+    from labctl.rig import build_rig
+
+    lab_path = tmp_path / "lab.toml"
+    lab_path.write_text(
+        '[lab]\nname = "sim-faults"\n[stage]\nbackend = "sim"\n[camera]\nbackend = "sim"\n'
+        '[faults.c867]\nmotion_error = [{command = "MOV", at = [2]}]\n'
+    )
+    protocol = load_protocol(str(ROOT / "protocols" / "silica-2.68um.toml")).protocol
+    rig = build_rig(protocol, load_lab(str(lab_path)).lab)
+    try:
+        stage = rig.stage
+        stage.connect()
+        stage.make_ready()
+        stage.move_and_wait(5.0)
+        with pytest.raises(MotionError):
+            stage.move_to(10.0)
+        assert rig.faults_injected() == {"c867 motion_error": 1}
+    finally:
+        rig.close()
