@@ -122,7 +122,11 @@ def assert_failed_cleanly(got: dict[str, Any], cause: str, *, halted: bool = Tru
     assert got["code"] == 1
     assert got["status"] == "failed" and cause in got["reason"], got["reason"]
     lines = got["stderr"].strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in got["stderr"], got["stderr"]
+    # One line says how the run ended; after a device fault a second one gives the resume
+    # command (labctl run's hint), nothing else.
+    hints = [line for line in lines[1:] if "continue the record with: labctl resume" in line]
+    assert len(lines) == 1 + len(hints) <= 2, got["stderr"]
+    assert "Traceback" not in got["stderr"], got["stderr"]
     assert lines[0].startswith(f"labctl run: failed: {cause}")
     if halted:
         assert "; stage halted;" in lines[0]
