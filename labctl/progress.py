@@ -349,17 +349,27 @@ class ProgressPublisher:
             self.state["eta_utc"] = None
             self._write()
 
+    def resumed(self, avalanche: int, tilt_end_utc: dt.datetime) -> None:
+        """The run continues the record of ``avalanche`` whose tilt ended at
+        ``tilt_end_utc`` (run clock): its ETA and captures count from then."""
+        self._resumed_record = (avalanche, tilt_end_utc)
+
     # -- internals -----------------------------------------------------------------------------
     _tilt_end_run: dt.datetime | None = None
+    _resumed_record: tuple[int, dt.datetime] | None = None
 
     def _eta_for(self, avalanche: int | None, name: str, begun: dt.datetime) -> None:
-        """ETA = when this step began + its planned duration + every later planned step."""
+        """ETA = when this step began + its planned duration + every later planned step
+        (a record begins when its tilt ended, also when a resumed run takes it up)."""
         keys = [(a, n) for a, n, _ in self._planned]
         try:
             i = keys.index((avalanche, name))
         except ValueError:
             return
         if name == "record":
+            resumed = self._resumed_record
+            if resumed is not None and resumed[0] == avalanche:
+                begun = resumed[1]
             self._tilt_end_run = begun
         rest = sum(d for _, _, d in self._planned[i:])
         self.state["eta_utc"] = utc_iso(begun + dt.timedelta(seconds=rest))

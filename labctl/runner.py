@@ -432,6 +432,8 @@ def run_on_rig(
             if calibration is not None and isinstance(meter, EstimateMeter):
                 meter.restore(calibration)
             publisher = _publisher(req, rig, writer, run_id, start, plan, full_plan)
+            if resume is not None and resume.continue_avalanche:
+                publisher.resumed(resume.avalanche, resume.rejoin.tilt_end_utc)
             publisher.start()
             recorder = StoreRecorder(
                 writer,

@@ -158,3 +158,17 @@ def test_a_reused_pid_is_not_the_writer() -> None:
     assert process_alive(me, None, socket.gethostname()) is True
     assert process_alive(me, -1, socket.gethostname()) is False
     assert process_alive(me, None, "another-host") is None
+
+
+def test_a_resumed_record_counts_its_eta_from_its_tilt(tmp_path: Path) -> None:
+    clocks = Clocks()
+    pub = make(tmp_path, clocks)
+    tilt_end = T0 - dt.timedelta(seconds=600.0)  # the record began 10 min ago, then stopped
+    pub.resumed(1, tilt_end)
+    pub.step(1, "record")
+    doc = read_progress(tmp_path)
+    assert doc is not None
+    assert near(doc["eta_utc"], tilt_end + dt.timedelta(seconds=1010.0))  # record + finish
+    pub.recorded(frames=5, avalanche=1, row=4, time_s=600.5, next_capture_s=700.0)
+    nxt = read_progress(tmp_path)
+    assert nxt is not None and near(nxt["next_capture_utc"], tilt_end + dt.timedelta(seconds=700))
