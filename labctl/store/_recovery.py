@@ -33,6 +33,23 @@ from labctl.store._reader import (
 from labctl.store._writer import RunWriter, close_fields
 
 
+def _check_crashed(src: RunFile, p: Path, what: str) -> None:
+    """Raise unless ``src`` was left ``running`` by a writer that died and its committed
+    data passes its checks (frame CRCs, rows against the journal)."""
+    if src.status != "running":
+        raise RunFileError(
+            f"{p}: status is {src.status!r}; only a crashed run (status 'running', its writer "
+            f"gone) {what}"
+        )
+    report = src.verify()
+    if not report.ok:
+        raise RunFileError(
+            f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
+            f"journal mismatches {list(report.journal_mismatches)[:5]}); the file is left as "
+            "it is"
+        )
+
+
 def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
     """Write the committed content of ``src`` into a fresh run file in ``work_dir``, through
     the same writer (so the layout is identical), closed as ``"failed"``."""
@@ -112,18 +129,7 @@ def mark_failed(
     stamp = utc_now_iso().replace(":", "").replace("-", "")[:15]
     crashed = run_dir / f"crashed-{stamp}Z.h5"
     with open_run(p) as src:
-        if src.status != "running":
-            raise RunFileError(
-                f"{p}: status is {src.status!r}; only a crashed run (status 'running') "
-                "can be marked failed"
-            )
-        report = src.verify()
-        if not report.ok:
-            raise RunFileError(
-                f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
-                f"journal mismatches {list(report.journal_mismatches)[:5]}); not rebuilt, the "
-                "file is left as it is"
-            )
+        _check_crashed(src, p, "can be marked failed")
         check_disk_space(p.parent, p.stat().st_size + 4 * RECORD_MARGIN_BYTES)
         frames = src.n_frames
         kept = (
@@ -146,15 +152,7 @@ def mark_failed(
     fsync_dir(run_dir)
     fsync_dir(p.parent)
     shutil.rmtree(work)
-    journal = run_dir / JOURNAL_NAME
-    if journal.exists():
-        fd = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
-        try:
-            # Start on a fresh line in case the crash tore the last one.
-            os.write(fd, b"\n" + encode_line(close_fields("failed", reason, utc_now_iso())))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    _append_journal(run_dir / JOURNAL_NAME, close_fields("failed", reason, utc_now_iso()))
     with suppress(FileNotFoundError):
         (run_dir / RESERVE_NAME).unlink()
     if keep_original:
@@ -217,18 +215,7 @@ def mark_interrupted(path: str | os.PathLike[str], why: str) -> Interruption:
     p = Path(path)
     run_dir = run_dir_path(p)
     with open_run(p) as src:
-        if src.status != "running":
-            raise RunFileError(
-                f"{p}: status is {src.status!r}; only a run left 'running' by a writer that "
-                "died can be recovered"
-            )
-        report = src.verify()
-        if not report.ok:
-            raise RunFileError(
-                f"{p}: committed data fails its checks (bad frames {list(report.bad_frames)}, "
-                f"journal mismatches {list(report.journal_mismatches)[:5]}); the file is left "
-                "as it is"
-            )
+        _check_crashed(src, p, "can be recovered")
         frames = src.n_frames
         av_index, last_t, last_utc = _last_frame(src)
         open_avalanche = next((av.index for av in reversed(src.avalanches) if not av.end_time), 0)
