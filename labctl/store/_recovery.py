@@ -243,6 +243,9 @@ def mark_interrupted(path: str | os.PathLike[str], why: str) -> Interruption:
             ("message", note),
         ):
             ds = ev[name]
+            # Cut the row a kill may have left half written first: overwriting it would make
+            # HDF5 free a string of it that never reached the disk ("bad heap index").
+            ds.resize(row, axis=0)
             ds.resize(row + 1, axis=0)
             ds[row] = value
         ev.attrs.modify(N_COMMITTED, np.int64(row + 1))
