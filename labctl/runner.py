@@ -395,6 +395,9 @@ def run_on_rig(
     stage_claim: Claim | None = None,
     resume: ResumeSpec | None = None,
 ) -> int:
+    """Run ``req`` on a built ``rig`` into run ``run_id`` (a new file, or with ``resume``
+    the interrupted one, continued); closes everything whatever happens and returns the
+    exit code. ``start`` is the run's UTC time now (the progress file's clock)."""
     from labctl.estimate_meter import EstimateMeter
     from labctl.plan import RigTiming, make_plan
     from labctl.store import RunFileError, RunWriter
