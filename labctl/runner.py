@@ -513,13 +513,9 @@ def run_on_rig(
     else:
         stage = "stage halted" if halted else "stage stop FAILED: check the stage"
         where = f"; run file {path}" if path.exists() else ""
-        print(f"labctl run: {status}: {_one_line(reason)}; {stage}{where}", file=sys.stderr)
         if device_fault and path.exists() and writer is not None and writer.committed_frames:
-            print(
-                "labctl run: the device fault outlived its retries; once the device is back, "
-                f"continue the record with: labctl resume {path} --lab {req.lab.source}",
-                file=sys.stderr,
-            )
+            where += f"; once the device is back: labctl resume {path} --lab {req.lab.source}"
+        print(f"labctl run: {status}: {_one_line(reason)}; {stage}{where}", file=sys.stderr)
     if on_end is not None:
         on_end(RunEnd(path, status, reason, code))
     return code

@@ -145,3 +145,19 @@ def test_resume_refuses_a_run_that_is_still_open(tmp_path: Path) -> None:
     assert err.returncode == 1 and "only an interrupted run" in err.stderr
     assert len(err.stderr.strip().splitlines()) == 1
     assert json.loads((run_file.with_suffix("") / "progress.json").read_text())["frames"] == 3
+
+
+def test_a_run_ended_by_a_device_fault_prints_the_resume_command(tmp_path: Path) -> None:
+    from labctl.lab import shipped_path
+
+    lab = tmp_path / "lab.toml"
+    lab.write_text(shipped_path("sim").read_text() + "\n[faults.camera]\nbroken_from = 8\n")
+    out = tmp_path / "runs"
+    done = subprocess.run(
+        [sys.executable, "-m", "labctl", "run", PROTOCOL, "--lab", str(lab), "--out", str(out),
+         "--set", f"record.frames={FRAMES}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    (run_file,) = out.glob("*.h5")
+    assert done.returncode == 1 and "failed: CameraError" in done.stderr
+    assert f"labctl resume {run_file} --lab {lab}" in done.stderr

@@ -1,5 +1,5 @@
-"""Explicit recovery of a crashed run: :func:`mark_failed` rebuilds it through the writer;
-:func:`mark_interrupted` closes it in place as ``interrupted`` (frames and rows untouched)."""
+"""Explicit recovery of a crashed run: :func:`mark_failed` and :func:`mark_interrupted`
+rebuild it through the writer into a fresh file closed as ``failed`` or ``interrupted``."""
 
 from __future__ import annotations
 
@@ -12,17 +12,13 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-import h5py
-import numpy as np
-
 from labctl.store._disk import RECORD_MARGIN_BYTES, check_disk_space, fsync_dir
 from labctl.store._journal import encode_line
 from labctl.store._layout import (
-    EVENTS,
     JOURNAL_NAME,
-    N_COMMITTED,
     RESERVE_NAME,
     RunFileError,
+    RunStatus,
     run_dir_path,
     utc_now_iso,
 )
@@ -50,9 +46,17 @@ def _check_crashed(src: RunFile, p: Path, what: str) -> None:
         )
 
 
-def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
+def _rebuild(
+    src: RunFile,
+    work_dir: Path,
+    reason: str,
+    note: str,
+    status: RunStatus = "failed",
+    end_time: str | None = None,
+) -> Path:
     """Write the committed content of ``src`` into a fresh run file in ``work_dir``, through
-    the same writer (so the layout is identical), closed as ``"failed"``."""
+    the same writer (so the layout is identical), closed as ``status``; ``end_time`` (if
+    given) ends an avalanche left open and the run."""
     w = RunWriter.__new__(RunWriter)
     w._open(
         src.run_id,
@@ -84,7 +88,8 @@ def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
             )
         current = w._av
         assert current is not None
-        w._guarded("ending an avalanche", partial(w._end_avalanche, current, av.end_time))
+        ended = av.end_time or end_time
+        w._guarded("ending an avalanche", partial(w._end_avalanche, current, ended))
 
     def events() -> None:
         for e in src.events:
@@ -93,7 +98,8 @@ def _rebuild(src: RunFile, work_dir: Path, reason: str, note: str) -> Path:
         w._f.attrs.modify("recovery", note)
 
     w._guarded("copying the events", events)
-    w._guarded("closing the run", lambda: w._finish("failed", reason, src.end_time))
+    finish_time = src.end_time or end_time
+    w._guarded("closing the run", lambda: w._finish(status, reason, finish_time))
     return w.path
 
 
@@ -121,15 +127,27 @@ def mark_failed(
     still open by a live writer or fails its checks, :class:`DiskSpaceError` if the folder
     cannot hold the copy.
     """
-    p = Path(path)
     if not isinstance(reason, str) or not reason:
         raise ValueError("give the reason the run failed (a non-empty string)")
+    return _close_crashed(Path(path), "failed", reason, keep_original=keep_original)
+
+
+def _close_crashed(
+    p: Path,
+    status: RunStatus,
+    reason: str,
+    *,
+    keep_original: bool,
+    end_time: str | None = None,
+) -> Path | None:
+    """Rebuild the crashed run ``p`` into a fresh file closed as ``status`` (see
+    :func:`mark_failed`); returns where the crashed original was kept, if it was."""
     run_dir = run_dir_path(p)
     work = run_dir / "recovery"
     stamp = utc_now_iso().replace(":", "").replace("-", "")[:15]
     crashed = run_dir / f"crashed-{stamp}Z.h5"
     with open_run(p) as src:
-        _check_crashed(src, p, "can be marked failed")
+        _check_crashed(src, p, f"can be closed as {status}")
         check_disk_space(p.parent, p.stat().st_size + 4 * RECORD_MARGIN_BYTES)
         frames = src.n_frames
         kept = (
@@ -144,7 +162,7 @@ def mark_failed(
             shutil.rmtree(work)  # scratch left by an interrupted earlier attempt
         work.mkdir(parents=True)
         try:
-            rebuilt = _rebuild(src, work, reason, note)
+            rebuilt = _rebuild(src, work, reason, note, status, end_time)
         except RunFileError as exc:
             raise RunFileError(f"{p}: recovery failed: {exc}") from exc
     os.replace(p, crashed)
@@ -152,7 +170,7 @@ def mark_failed(
     fsync_dir(run_dir)
     fsync_dir(p.parent)
     shutil.rmtree(work)
-    _append_journal(run_dir / JOURNAL_NAME, close_fields("failed", reason, utc_now_iso()))
+    _append_journal(run_dir / JOURNAL_NAME, close_fields(status, reason, end_time or utc_now_iso()))
     with suppress(FileNotFoundError):
         (run_dir / RESERVE_NAME).unlink()
     if keep_original:
@@ -200,81 +218,31 @@ def _append_journal(journal: Path, *lines: dict[str, object]) -> None:
 
 
 def mark_interrupted(path: str | os.PathLike[str], why: str) -> Interruption:
-    """Close a run whose writer died (status ``"running"``) as ``"interrupted"``, in place.
+    """Close a run whose writer died (status ``"running"``) as ``"interrupted"``.
 
-    Every committed frame and row stays exactly as it is: only the root's ``status``,
-    ``reason``, ``end_time`` and ``recovery`` attributes, the ``end_time`` of the avalanche
-    that was open, and one more ``recovery`` event change. The reason names ``why`` and
-    the time of the last frame; the journal gets the event and a ``close`` line; the disk
-    reserve is removed. The committed data is checked (frame CRCs, rows against the
-    journal) first; a failed check raises and leaves the file untouched.
+    As :func:`mark_failed` does, the crashed file is not written to again (a write could
+    trip over what HDF5 left half written at the kill, e.g. a global-heap collection:
+    "bad heap index"): its committed frames, rows, events and metadata are copied byte for
+    byte into a fresh file by the normal writer, checked first (frame CRCs, rows against
+    the journal), and closed as ``interrupted`` with a reason naming ``why`` and the time of
+    the last frame, which also ends the avalanche that was open. The fresh file takes the
+    run file's name, the crashed one is deleted, the journal gets a ``close`` line and the
+    disk reserve is removed; ``labctl resume`` can then continue the cleanly closed file.
 
     Raises :class:`RunFileError` if the file is not a run left ``running``, is still open by
-    a live writer (HDF5's lock) or fails its checks.
+    a live writer (HDF5's lock) or fails its checks; :class:`DiskSpaceError` if the folder
+    cannot hold the copy.
     """
     p = Path(path)
-    run_dir = run_dir_path(p)
     with open_run(p) as src:
         _check_crashed(src, p, "can be recovered")
         frames = src.n_frames
         av_index, last_t, last_utc = _last_frame(src)
-        open_avalanche = next((av.index for av in reversed(src.avalanches) if not av.end_time), 0)
     if frames:
         reason = (
             f"{why}; last frame {frames} at {last_utc} (avalanche {av_index}, t = {last_t:.1f} s)"
         )
     else:
         reason = f"{why}; no frame was recorded"
-    now = utc_now_iso()
-    end = last_utc or now
-    note = f"closed as interrupted on {now} by labctl recover: {reason}"
-    try:
-        f = h5py.File(p, "r+", libver=("earliest", "v110"))
-    except Exception as exc:  # the lock of a live writer, most likely
-        raise RunFileError(f"{p}: cannot be opened for recovery ({exc})") from exc
-    try:
-        ev = f[EVENTS]
-        row = int(ev.attrs[N_COMMITTED])
-        for name, value in (
-            ("time_s", math.nan),
-            ("utc", now),
-            ("avalanche", 0),
-            ("step", "recovery"),
-            ("message", note),
-        ):
-            ds = ev[name]
-            # Cut the row a kill may have left half written first: overwriting it would make
-            # HDF5 free a string of it that never reached the disk ("bad heap index").
-            ds.resize(row, axis=0)
-            ds.resize(row + 1, axis=0)
-            ds[row] = value
-        ev.attrs.modify(N_COMMITTED, np.int64(row + 1))
-        for index in range(1, int(f.attrs["n_avalanches"]) + 1):
-            g = f[f"avalanche_{index:02d}"]
-            if index == open_avalanche and not str(g.attrs["end_time"]):
-                g.attrs.modify("end_time", end)
-        a = f.attrs
-        a.modify("status", "interrupted")
-        a.modify("reason", reason)
-        a.modify("end_time", end)
-        a.modify("recovery", note)
-        f.flush()
-    finally:
-        f.close()
-    fd = os.open(p, os.O_RDONLY | os.O_CLOEXEC)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    lines: list[dict[str, object]] = [
-        {"k": "event", "time_s": math.nan, "utc": now, "av": 0, "step": "recovery",
-         "message": note},
-    ]  # fmt: skip
-    if open_avalanche:
-        lines.append({"k": "end_avalanche", "av": open_avalanche, "end_time": end})
-    lines.append(close_fields("interrupted", reason, end))
-    _append_journal(run_dir / JOURNAL_NAME, *lines)
-    with suppress(FileNotFoundError):
-        (run_dir / RESERVE_NAME).unlink()
-    fsync_dir(run_dir)
+    _close_crashed(p, "interrupted", reason, keep_original=False, end_time=last_utc or None)
     return Interruption(reason, frames, last_utc, av_index, last_t)
