@@ -3,9 +3,9 @@
 A run killed with ``kill -9`` (or by a power cut, an OOM kill) leaves its file ``running``
 and its disk reserve behind. Recovery checks that the writer is really gone — its progress
 file names the process, and HDF5's lock would refuse a live writer anyway — then closes the
-file in place (:func:`labctl.store.mark_interrupted`): every recorded frame and row is kept
-as it is, the reason names the time of the last frame, and ``labctl resume`` can continue
-the record.
+run (:func:`labctl.store.mark_interrupted`): every recorded frame and row is checked and
+copied byte for byte into a fresh file of the same name, closed as ``interrupted`` with the
+time of the last frame in its reason, and ``labctl resume`` can continue the record.
 """
 
 from __future__ import annotations
