@@ -150,7 +150,6 @@ def cmd_completion(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.catalog import resolve_protocol
     from labctl.plan import RigTiming, format_plan, frame_bytes_estimate, make_plan
-    from labctl.predict import design_warnings
     from labctl.protocol import load_protocol
 
     p = load_protocol(resolve_protocol(args.protocol), args.overrides).protocol
@@ -168,8 +167,6 @@ def cmd_plan(args: argparse.Namespace, out: TextIO) -> int:
     else:
         print(f"plan for lab {lab.source} ({lab.lab.lab.description})", file=out)
         print(format_plan(plan, start), file=out)
-        for w in design_warnings(p):
-            print(f"warning: {w}", file=out)
     return 0
 
 

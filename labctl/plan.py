@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 
 from drivers.stage import MotionLogic
 from labctl.lab import Lab
+from labctl.predict import design_warnings
 from labctl.protocol import Protocol, pile_model
 from labctl.steps import (
     Finish,
@@ -326,7 +327,8 @@ def plan_warnings(
     p: Protocol, planned: Sequence[PlannedStep], timing: RigTiming
 ) -> tuple[str, ...]:
     """A schedule faster than the camera, too few frames in a fast regime, a record past
-    the sample's lifetime: one line each."""
+    the sample's lifetime, and the physics warnings of :func:`labctl.predict.design_warnings`
+    (a tilt not above θ_c, no logarithmic regime): one line each."""
     out: list[str] = []
     cycle_s = timing.capture_s
     for s in planned:
@@ -375,6 +377,7 @@ def plan_warnings(
                 f"sample's lifetime of {format_duration(lifetime_s)} (sample.lifetime_s): "
                 f"{after} of its frames come later"
             )
+    out.extend(design_warnings(p))
     return tuple(out)
 
 

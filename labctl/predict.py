@@ -5,7 +5,8 @@ for the batch (:func:`predict`): the protocol's relaxation law (:func:`labctl.pr
 pile_model`) from its θ_start, with a band over α in ``ALPHA_RANGE`` (the experiment's
 range of reasonable agreement), θ_c ± ``THETA_C_BAND_DEG`` and Pe over the diameter's
 spread (Pe ∝ d⁴); the time to reach given angles; the time to flatten (|θ| below
-``FLAT_DEG``); and whether that happens within the record.
+``FLAT_DEG``); and whether that happens within the record and before the sample's
+lifetime (``sample.lifetime_s``, counted from the start of the run).
 
 :func:`design_warnings` is the one place for the physics checks of a protocol that
 ``labctl validate``, ``labctl plan`` and ``labctl predict`` all print: a tilt that does not
@@ -93,9 +94,19 @@ class Prediction:
     record_s: float
     warnings: tuple[str, ...]
 
+    lifetime_s: float = math.inf
+    """The sample's lifetime (``sample.lifetime_s``), s from the start of the run."""
+    tilt_at_s: float = 0.0
+    """When the tilt comes after the start of the run (stir and sedimentation), s."""
+
     @property
     def flat_within_record(self) -> bool:
         return self.flat.time_s <= self.record_s
+
+    @property
+    def flat_within_lifetime(self) -> bool:
+        """Whether the pile flattens before the sample's lifetime is over."""
+        return self.tilt_at_s + self.flat.time_s <= self.lifetime_s
 
     def as_dict(self) -> dict[str, Any]:
         def num(v: float) -> float | None:
@@ -127,6 +138,9 @@ class Prediction:
             "flat": reach(self.flat),
             "record_s": self.record_s,
             "flat_within_record": self.flat_within_record,
+            "lifetime_s": num(self.lifetime_s),
+            "tilt_at_s": self.tilt_at_s,
+            "flat_within_lifetime": self.flat_within_lifetime,
             "warnings": list(self.warnings),
         }
 
@@ -199,7 +213,15 @@ def predict(p: Protocol, angles_deg: tuple[float, ...] = ()) -> Prediction:
         flat=_reach(FLAT_DEG, theta0, nominal, corners),
         record_s=p.record.duration_s,
         warnings=tuple(design_warnings(p)),
+        lifetime_s=p.sample.lifetime_s,
+        tilt_at_s=_tilt_at_s(p),
     )
+
+
+def _tilt_at_s(p: Protocol) -> float:
+    """When the first tilt comes after the start of the run, s: the stir (turns at its
+    speed) and the sedimentation (connecting, zeroing and the tilt itself take seconds)."""
+    return p.stir.turns * 360.0 / p.stir.speed_deg_s + p.sediment.duration_s
 
 
 def _duration(t: float) -> str:
@@ -229,7 +251,11 @@ def format_prediction(pr: Prediction) -> str:
             f"(band {_duration(r.band_s[0])} – {_duration(r.band_s[1])})"
         )
     within = "within" if pr.flat_within_record else "not within"
-    lines.append(f"the pile flattens {within} the record ({_duration(pr.record_s)})")
+    alive = "before" if pr.flat_within_lifetime else "after"
+    lines.append(
+        f"the pile flattens {within} the record ({_duration(pr.record_s)}) and {alive} the "
+        f"sample's lifetime ({_duration(pr.lifetime_s)} from the start of the run)"
+    )
     lines.append(f"{'t (s)':>10} {'θ (deg)':>8} {'band (deg)':>15}")
     step = max(1, len(pr.time_s) // 12)
     for t, th, (lo, hi) in list(zip(pr.time_s, pr.theta_deg, pr.theta_band_deg, strict=True))[

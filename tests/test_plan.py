@@ -191,7 +191,9 @@ def test_too_few_frames_in_the_fast_regime() -> None:
     best = camera_frames_within(fast_phase_s(15.0))
     assert "2 frames in the fast regime" in warning and f"it would get {best}" in warning
     below = rig_plan(lifetime, "tilt.theta_start_deg=6")  # below θ_c: no fast regime
-    assert record_row(below)["fast_regime_s"] == 0 and below["warnings"] == []
+    assert record_row(below)["fast_regime_s"] == 0
+    (warning,) = below["warnings"]  # ... which the physics warning says, not a frame count
+    assert warning.startswith("tilt.theta_start_deg: 6° does not exceed θ_c = 8°")
 
 
 def fast_phase_s(theta_deg: float) -> float:

@@ -65,7 +65,9 @@ def test_prediction_follows_the_model() -> None:
         at = float(np.degrees(m.curve_rad(np.array([r.time_s]), math.radians(15.0)))[0])
         assert at == pytest.approx(r.angle_deg, abs=1e-6)
         assert r.band_s[0] <= r.time_s <= r.band_s[1]
-    assert pr.flat.angle_deg == FLAT_DEG and pr.flat_within_record
+    assert pr.flat.angle_deg == FLAT_DEG and pr.flat_within_record and pr.flat_within_lifetime
+    short = load_protocol(LOW_PE, ["sample.lifetime_s=600.0"]).protocol
+    assert not predict(short).flat_within_lifetime  # sediments 300 s, flat after ~14 min
     assert pr.fast_phase_s == pytest.approx(m.fast_phase_duration_s(math.radians(15.0)))
     assert any("no logarithmic regime" in w for w in pr.warnings)
 
@@ -78,7 +80,8 @@ def test_predict_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert doc["peclet_range"][0] < 397 < doc["peclet_range"][1]
     (reach,) = doc["reach"]
     assert reach["angle_deg"] == 7.5 and 30 < reach["time_s"] < 172800
-    assert doc["flat_within_record"] is False and doc["warnings"] == []
+    assert doc["flat_within_record"] is False and doc["flat_within_lifetime"] is False
+    assert doc["warnings"] == []
     out = io.StringIO()
     assert main(["predict", NACL], out) == 0
     text = out.getvalue()
