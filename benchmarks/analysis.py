@@ -13,9 +13,10 @@ batches beside the world's. The truth is read only here, to check.
 
 ``--variant`` (repeatable; default: ``default``) picks the world's ``[model]``; ``--out``
 keeps the run files (default: a temporary folder, deleted afterwards); ``--reuse``
-analyses runs already in ``--out``; ``--figures`` writes the figures of ``labctl analyze
---figures`` (docs/analysis-*.png are made with ``--figures docs``). A 48 h run takes about
-half a minute to make.
+analyses runs already in ``--out``; ``--figures`` writes the README's figures of the first
+variant (docs/analysis-*.png are made with ``--figures docs --series``); ``--series`` also
+runs a θ_start series 10°–50° of one sample (with a burst for the heat map). A 48 h run
+takes half a minute to a few minutes to make.
 """
 
 from __future__ import annotations
@@ -31,7 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
-from labctl.analysis.figures import write_figures
+from labctl.analysis.figures import (
+    batches_figure,
+    model_figure,
+    regimes_figure,
+    salt_figure,
+    save_png,
+    slopes_figure,
+)
 from labctl.analysis.runs import RunResult, analyze_run, combine
 from labctl.backends import sample_config
 from labctl.cli import main
@@ -159,8 +167,20 @@ def bench_variant(out: Path, variant: str, reuse: bool, figures: Path | None) ->
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)"
     )
     if figures is not None:
-        written = write_figures(combine(list(runs.values())), figures)
-        print(f"figures: {', '.join(str(p) for p in written)}")
+        every = combine(list(runs.values()))
+        figures.mkdir(parents=True, exist_ok=True)
+        written = []
+        for name, fig in (
+            ("analysis-regimes.png", regimes_figure(every)),
+            ("analysis-batches.png", batches_figure(every)),
+            ("analysis-model.png", model_figure(every)),
+            ("analysis-slopes.png", slopes_figure(every)),
+            ("analysis-salt.png", salt_figure(every)),
+        ):
+            if fig is not None:
+                save_png(fig, figures / name)
+                written.append(name)
+        print(f"figures in {figures}: {', '.join(written)}")
 
 
 SERIES_BATCH = "silica-2.68um"

@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 DPI = 100
+MEAN_THETA = "θ (deg), mean over the accepted drums"
 
 
 def matplotlib_missing() -> bool:
@@ -267,6 +268,17 @@ def slopes_figure(analysis: Analysis) -> Figure:
     return fig
 
 
+def _finish(ax: Axes, xlabel: str, ylabel: str, title: str, size: float = 10) -> None:
+    """Log time axis, labels, grid, legend (when anything is labelled) and title."""
+    ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="major", alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=size)
+
+
 def _by_pe(analysis: Analysis) -> list[tuple[RunResult, AvalancheResult]]:
     """One avalanche per run (its first), sorted by Pe."""
     return sorted(
@@ -288,12 +300,8 @@ def batches_figure(analysis: Analysis) -> Figure:
     for k, (r, av) in enumerate(entries):
         t, th = _mean_curve(av)
         ax.plot(t, th, "-", lw=1.4, color=_colour(k, len(entries)), label=_label(r, av))
-    ax.set_xscale("log")
-    ax.set_xlabel("time since the tilt (s)")
-    ax.set_ylabel("θ (deg), mean over the accepted drums")
-    ax.grid(True, which="major", alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title("All batches: fast avalanche, then creep slower at larger Pe", fontsize=10)
+    title = "All batches: fast avalanche, then creep slower at larger Pe"
+    _finish(ax, "time since the tilt (s)", MEAN_THETA, title)
     return fig
 
 
@@ -323,14 +331,9 @@ def model_figure(analysis: Analysis) -> Figure:
         after = t > t_c
         label = f"{_label(r, av)}: τ = {tau:.3g} s"
         ax.plot((t[after] - t_c) / tau, th[after], ".", ms=2.5, color=colour, label=label)
-    ax.set_xscale("log")
-    ax.set_xlabel("(t − t_c) / τ")
-    ax.set_ylabel("θ (deg)")
-    ax.grid(True, which="major", alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
     what = f"α = {alpha:.3g}" if alpha is not None else "no joint α"
-    ax.set_title(f"Creep law from θ_c ({what}, lines) and the measured creep (dots)", fontsize=10)
+    title = f"Creep law from θ_c ({what}, lines) and the measured creep (dots)"
+    _finish(ax, "(t − t_c) / τ", "θ (deg)", title)
     return fig
 
 
@@ -352,12 +355,8 @@ def theta_start_figure(analysis: Analysis) -> Figure | None:
             f"θ_c {_fmt(av.theta_c.mean)}°"
         )
         ax.plot(t, np.abs(th), "-", lw=1.3, color=_colour(k, len(avs)), label=label)
-    ax.set_xscale("log")
-    ax.set_xlabel("time since the tilt (s)")
-    ax.set_ylabel("|θ| (deg), mean over the accepted drums")
-    ax.grid(True, which="major", alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title(f"{batch}: the creep does not depend on θ_start", fontsize=10)
+    title = f"{batch}: the creep does not depend on θ_start"
+    _finish(ax, "time since the tilt (s)", "|θ| (deg), mean over the accepted drums", title)
     return fig
 
 
@@ -390,12 +389,9 @@ def salt_figure(analysis: Analysis) -> Figure | None:
         )
         if math.isfinite(av.theta_c.mean):
             ax.axhline(av.theta_c.mean, color=colour, ls=":", lw=0.9)
-    ax.set_xscale("log")
-    ax.set_xlabel("time since the tilt (s)")
-    ax.set_ylabel("θ (deg), mean over the accepted drums")
-    ax.grid(True, which="major", alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title("Water against NaCl: salt raises θ_c (dotted)", fontsize=10)
+    _finish(
+        ax, "time since the tilt (s)", MEAN_THETA, "Water against NaCl: salt raises θ_c (dotted)"
+    )
     return fig
 
 
