@@ -71,7 +71,7 @@ the grid then gets up to 40 more, the best point is refined with t_c free, and t
 grid is started from that refined fit."""
 
 TAIL_FRACTION = 0.02
-FAST_SPAN_DEG = 4.0
+FAST_SPAN_DEG = 6.0
 """Frames more than this above the straight-line break (a first guess of θ_c) are left
 out: the fast branch's simple flow law describes the end of the fast phase, not a pile
 flowing down from 45°."""
