@@ -208,6 +208,7 @@ def slopes_figure(analysis: Analysis) -> Figure:
     ax = fig.subplots()
     entries = [(r, av) for r, av in _entries(analysis) if av.slope.n]
     used = set(analysis.alpha.used) if analysis.alpha is not None else set()
+    placed: list[float] = []
     for r, av in entries:
         label = r.batch if len(r.avalanches) == 1 else f"{r.batch} #{av.index}"
         inside = label in used
@@ -227,7 +228,11 @@ def slopes_figure(analysis: Analysis) -> Figure:
             mfc="tab:blue" if inside else "none",
             capsize=3,
         )
-        ax.annotate(label, (r.peclet, y), textcoords="offset points", xytext=(6, 4), fontsize=7)
+        stack = sum(1 for p in placed if abs(math.log(p / r.peclet)) < 0.05)
+        placed.append(r.peclet)
+        ax.annotate(
+            label, (r.peclet, y), textcoords="offset points", xytext=(6, 4 - 10 * stack), fontsize=7
+        )
     ax.errorbar([], [], fmt="o", color="tab:blue", label="measured (95 % intervals; Pe ∓ σ_d)")
     ax.errorbar([], [], fmt="o", color="tab:gray", mfc="none", label="left out of α")
     fit = analysis.alpha
@@ -334,6 +339,7 @@ def model_figure(analysis: Analysis) -> Figure:
     what = f"α = {alpha:.3g}" if alpha is not None else "no joint α"
     title = f"Creep law from θ_c ({what}, lines) and the measured creep (dots)"
     _finish(ax, "(t − t_c) / τ", "θ (deg)", title)
+    ax.set_xlim(float(x[0]), float(x[-1]))
     return fig
 
 

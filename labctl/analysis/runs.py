@@ -79,6 +79,8 @@ HEATMAP_MAX_LAG_S = 5.0
 THETA_C_FLOOR_DEG = 0.3
 """Smallest robust spread of θ_c between drums, degrees: a drum is off only beyond
 ``OUTLIER_Z`` times the larger of this and the drums' own spread."""
+MIN_TAU_DRUMS = 3
+"""Fewest drums whose creep fit resolves τ for the avalanche to report it."""
 TAU_FRAMES = 2.0
 """The creep fit's τ counts as measured when 2τ/a spans this many frame intervals."""
 RMS_FACTOR = 4.0
@@ -380,7 +382,7 @@ def analyze_curves(
         hinge_theta=_summary([abs(d.hinge.theta_c_deg) if d.hinge else None for d in good]),
         slope=_summary([d.slope.slope_deg_per_decade if d.slope else None for d in good]),
         fast_phase_s=_summary(onset_times),
-        tau=_summary([d.onset.tau_tan_s for d in good if d.onset and _tau_resolved(d, t)]),
+        tau=_tau_summary([d.onset.tau_tan_s for d in good if d.onset and _tau_resolved(d, t)]),
         time_to_flat=_summary([d.time_to_flat_s for d in good]),
         tau_flat=_summary([d.tau_flat_s for d in good]),
         alpha=batch_alpha([d.alpha for d in good if d.alpha is not None], sigma_log_peclet),
@@ -426,6 +428,16 @@ def analyze_avalanche(
     except (ValueError, OSError) as exc:
         return dataclasses.replace(result, heatmap_problem=str(exc))
     return dataclasses.replace(result, heatmap=hm)
+
+
+def _tau_summary(taus: Sequence[float]) -> RobustSummary:
+    """τ of the creep fits that resolve it: at least ``MIN_TAU_DRUMS`` drums, outliers (in
+    log τ, where a degenerate fit wanders) left out; empty otherwise."""
+    if len(taus) < MIN_TAU_DRUMS:
+        return EMPTY
+    logs = robust_summary([math.log(x) for x in taus])
+    kept = [x for k, x in enumerate(taus) if k not in logs.outliers]
+    return robust_summary(kept, z=math.inf)
 
 
 def _summary(values: Sequence[float | None]) -> RobustSummary:
