@@ -352,7 +352,15 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
 def cmd_estimate(args: argparse.Namespace, out: TextIO) -> int:
     from labctl.estimate.cli import run
 
-    return run(list(args.images), args.json, args.zero, out, overlay_dir=args.overlay)
+    return run(
+        list(args.images),
+        args.json,
+        args.zero,
+        out,
+        overlay_dir=args.overlay,
+        drums_map=args.drums,
+        write_drums=args.write_drums,
+    )
 
 
 # -- analyze -------------------------------------------------------------------------------
@@ -618,6 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--overlay", metavar="DIR", help="write DIR/<image>.overlay.png: what the estimator saw"
     )
+    p.add_argument("--drums", metavar="MAP", help="measure the drums of this drum map (JSON)")
+    p.add_argument("--write-drums", metavar="MAP", help="save the drums found as a drum map (JSON)")
     p.set_defaults(handler=cmd_estimate)
 
     p = sub.add_parser("stage", help="operate the rotation stage: info, reference, move, stop")

@@ -199,6 +199,11 @@ class Estimation(_Section):
     roll: Literal["auto", "global", "per_drum", "none"] = Field(
         default="auto", description="camera-roll calibration on the flat pile"
     )
+    drum_map: str | None = Field(
+        default=None,
+        min_length=1,
+        description="drum map (JSON, labctl estimate --write-drums) used instead of finding drums",
+    )
 
 
 class Model(_Section):

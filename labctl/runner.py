@@ -429,6 +429,8 @@ def run_on_rig(
             else:
                 writer = RunWriter.reopen(resume.path, continue_avalanche=resume.continue_avalanche)
             meter = (meter_factory or EstimateMeter)(p, rig)
+            if isinstance(meter, EstimateMeter):
+                meter.overlay_dir = Path(writer.run_dir)  # overlay-zero/-latest.png
             full_plan = make_plan(p, RigTiming.for_lab(req.lab.lab), _frame_bytes(req))
             plan = full_plan if resume is None else resume.plan
             calibration = resume.tracker_calibration if resume is not None else None

@@ -118,8 +118,9 @@ def _grid(
 
 
 def _measurable(cx: float, cy: float, r: float, shape: tuple[int, int]) -> bool:
+    """The cavity lies within the image's pixels (their outer edges at −0.5 and W − 0.5)."""
     h, w = shape
-    return cx - r >= 0 and cy - r >= 0 and cx + r <= w - 1 and cy + r <= h - 1
+    return cx - r >= -0.5 and cy - r >= -0.5 and cx + r <= w - 0.5 and cy + r <= h - 0.5
 
 
 def _dust(img: NDArray[np.float64], n: int, scale: float, rng: np.random.Generator) -> None:

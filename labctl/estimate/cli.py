@@ -1,4 +1,5 @@
-"""``labctl estimate IMAGE... [--json] [--zero IMAGE] [--overlay DIR]``: θ of every drum.
+"""``labctl estimate IMAGE... [--json] [--zero IMAGE] [--overlay DIR] [--drums MAP]
+[--write-drums MAP]``: θ of every drum in drum photos.
 
 :func:`run` is the whole command; the application's argument parser only forwards to it.
 Any image Pillow reads works (JPEG, PNG, TIFF, colour or grey). With ``--zero`` the camera
@@ -8,11 +9,16 @@ radius), or the global roll.
 
 Output: a table, or with ``--json`` a list with one object per image::
 
-    [{"image": path, "drums": [{"center_px": [x, y], "radius_px": r,
+    [{"image": path, "drums": [{"index": k, "center_px": [x, y], "radius_px": r,
       "theta_deg": θ or null, "sigma_deg": σ or null, "quality": "..."}]}]
 
 ``--overlay DIR`` writes ``DIR/<image name>.overlay.png`` per image: drum circles coloured
 by quality, the fitted surface over the fitted part of the chord, θ ± σ and the quality.
+
+``--write-drums MAP`` saves the drums found (on the ``--zero`` image if given, else on the
+first image; with the roll when ``--zero`` is given) as a drum map, a JSON file
+(:mod:`labctl.estimate.drummap`); ``--drums MAP`` measures the drums of a map instead of
+finding them, numbered as in the map.
 
 An image that cannot be read gives one line ``FILE: cannot read image: reason`` and exit
 status 1, and nothing is measured.
@@ -104,23 +110,37 @@ def run(
     zero: str | None,
     out: TextIO,
     overlay_dir: str | None = None,
+    drums_map: str | None = None,
+    write_drums: str | None = None,
 ) -> int:
     """Measure θ in every image; print a table or JSON to ``out``; return the exit status.
 
     With ``overlay_dir`` every image also gets ``DIR/<image name>.overlay.png``: the drum
     circles, fitted surfaces, θ and quality per drum (:mod:`labctl.estimate.overlay`).
+    ``drums_map`` measures the drums of that drum map (:mod:`labctl.estimate.drummap`)
+    instead of finding them; ``write_drums`` saves the drums found (on the ``zero`` image
+    if given, else on the first image), with the roll if ``zero`` is given, as a drum map,
+    and measures every image with them.
     """
     paths = list(images) + ([zero] if zero is not None else [])
     if not images:
         out.write("estimate: no image given\n")
         return 2
+    tracker: DrumTracker | None = None
+    if drums_map is not None:
+        from labctl.estimate.drummap import load_drum_map
+
+        try:
+            tracker = load_drum_map(drums_map)
+        except ValueError as exc:
+            out.write(f"{exc}\n")
+            return 1
     loaded = _read_all(paths, out)
     if loaded is None:
         return 1
-    tracker: DrumTracker | None = None
     roll_note = ""
     if zero is not None:
-        tracker = DrumTracker()
+        tracker = tracker or DrumTracker()
         try:
             cal = tracker.calibrate_roll(loaded[zero])
         except ValueError as exc:
@@ -130,12 +150,32 @@ def run(
             f"roll from {zero}: {cal.global_deg:+.3f}° ± {cal.global_sigma_deg:.3f}° "
             f"({cal.mode}, χ² = {cal.chi2:.1f} for {cal.dof} dof)"
         )
+    if write_drums is not None:
+        from labctl.estimate.drummap import save_drum_map
+
+        tracker = tracker or DrumTracker()
+        if not tracker.drums:
+            tracker.detect(loaded[images[0]])
+        try:
+            save_drum_map(write_drums, tracker)
+        except OSError as exc:
+            out.write(f"{write_drums}: cannot write drum map: {exc.strerror or exc}\n")
+            return 1
+    # With a drum map (given or written) every image is measured on its drums, numbered
+    # as in the map; otherwise each image is searched on its own.
+    fixed = tracker if tracker is not None and (drums_map or write_drums) else None
     results: list[tuple[str, list[DrumEstimate]]] = []
     for p in images:
-        est = estimate_frame(loaded[p])
-        drums = list(est.drums)
-        if tracker is not None and tracker.roll is not None:
-            drums = [_apply_roll(d, tracker) for d in drums]
+        if fixed is not None:
+            try:
+                drums = list(fixed.measure(loaded[p]).drums)
+            except ValueError as exc:
+                out.write(f"{p}: {exc}\n")
+                return 1
+        else:
+            drums = list(estimate_frame(loaded[p]).drums)
+            if tracker is not None and tracker.roll is not None:
+                drums = [_apply_roll(d, tracker) for d in drums]
         results.append((p, drums))
         if overlay_dir is not None:
             from labctl.estimate.overlay import draw_overlay, write_overlay
@@ -152,6 +192,7 @@ def run(
                 "image": p,
                 "drums": [
                     {
+                        "index": d.index,
                         "center_px": [d.center_px[0], d.center_px[1]],
                         "radius_px": d.radius_px,
                         "theta_deg": d.theta_deg,

@@ -99,9 +99,12 @@ def draw_overlay(
             label = f"{d.index}: {d.theta_deg:+.2f}±{d.sigma_deg:.2f}°"
         else:
             label = f"{d.index}: —"
+        # Above the circle, or below it where the frame's top edge is; never off the left.
+        lx = max(2.0, cx - r)
+        ly = cy - r - 2.3 * font_px if cy - r - 2.3 * font_px >= 0 else cy + r + 0.2 * font_px
         for k, text in enumerate((label, str(d.quality))):
             draw.text(
-                (cx - r, cy - r - (2.3 - 1.15 * k) * font_px),
+                (lx, ly + 1.15 * k * font_px),
                 text,
                 fill=colour,
                 font=font,

@@ -97,7 +97,7 @@ MIN_TWO_PHASE_ETA = 0.72
 MIN_CONTRAST_SNR = 5.0
 #: Calibration of σθ: the measured error spread over the modelled one, from the
 #: adversarial scenes of the tests and the simulated micrographs (see ``benchmarks``).
-SIGMA_SCALE = 1.1
+SIGMA_SCALE = 1.2
 #: Fluid-fraction level whose crossing marks the edge.
 EDGE_LEVEL = 0.7
 

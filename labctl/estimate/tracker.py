@@ -37,6 +37,7 @@ from drivers.camera import Frame
 from labctl.estimate.drums import DrumCircle, circle_in_frame, find_drums, refine_circle
 from labctl.estimate.image import check_image
 from labctl.estimate.surface import (
+    MAX_SIGMA_DEG,
     OK,
     OUT_OF_FRAME,
     POOR_FIT,
@@ -640,8 +641,10 @@ class DrumTracker:
                 OUT_OF_FRAME,
                 reason="drum not in view",
             )
-        if fit.quality == POOR_FIT:
-            # A quality flag trips: re-fit the rim in place and measure again.
+        imprecise = fit.sigma_deg is not None and fit.sigma_deg > MAX_SIGMA_DEG
+        if fit.quality == POOR_FIT and not imprecise:
+            # A quality flag trips (not a mere large σ, as of a defocused frame, which no
+            # rim can mend): re-fit the rim in place and measure again.
             d = refine_circle(img, *tr.center_px, tr.rim_radius_px)
             if d is not None and d.coverage >= 0.25:
                 moved = math.hypot(
