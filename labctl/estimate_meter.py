@@ -9,8 +9,9 @@ tracker does not report is ``"missing"``.
 
 With :attr:`EstimateMeter.overlay_dir` set (the run's side folder ``DIR/<run-id>/``) the
 meter shows what it saw (:mod:`labctl.estimate.overlay`): ``overlay-zero.png`` from each
-zero frame and ``overlay-latest.png`` from the latest measured frame, at most every
-:data:`OVERLAY_EVERY_S` of the run's time, both replaced atomically.
+zero frame and ``overlay-latest.png`` from the latest measured frame, at most one every
+:data:`OVERLAY_EVERY_S` of real time (a simulated run is faster than its clock; drawing
+costs about 0.1 s), both replaced atomically.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +33,8 @@ from labctl.estimate import DrumTracker, FrameEstimate, estimate_frame
 from labctl.protocol import Protocol
 from labctl.quality import Quality
 
-#: Least run time between two ``overlay-latest.png``, seconds.
-OVERLAY_EVERY_S = 10.0
+#: Least real time between two ``overlay-latest.png``, seconds.
+OVERLAY_EVERY_S = 5.0
 OVERLAY_ZERO = "overlay-zero.png"
 OVERLAY_LATEST = "overlay-latest.png"
 
@@ -58,6 +61,8 @@ class EstimateMeter:
             self.tracker.window_fraction = p.estimation.fit_fraction
         self.last_calibration: dict[str, Any] = {}
         self.overlay_dir: Path | None = None
+        self.overlay_clock: Callable[[], float] = time.monotonic
+        """Real time for the overlays' rate, s (a test gives its own)."""
         self._overlay_time_s = -math.inf
 
     def _overlay(self, frame: Frame, est: FrameEstimate, name: str) -> None:
@@ -106,9 +111,11 @@ class EstimateMeter:
     def measure(self, frame: Frame, stage_angle_deg: float) -> DrumReading:
         """θ of every drum in ``frame`` (NaN and "missing" where the tracker has nothing)."""
         est = self.tracker.measure(frame, stage_angle_deg)
-        if frame.time_s - self._overlay_time_s >= OVERLAY_EVERY_S:
-            self._overlay_time_s = frame.time_s
-            self._overlay(frame, est, OVERLAY_LATEST)
+        if self.overlay_dir is not None:
+            now = self.overlay_clock()
+            if now - self._overlay_time_s >= OVERLAY_EVERY_S:
+                self._overlay_time_s = now
+                self._overlay(frame, est, OVERLAY_LATEST)
         theta = np.full(self.n_drums, np.nan)
         sigma = np.full(self.n_drums, np.nan)
         quality = [Quality.MISSING] * self.n_drums

@@ -27,6 +27,8 @@ def _frame(img: np.ndarray, time_s: float) -> Frame:
 def test_zero_and_latest_overlays_beside_the_journal(tmp_path: Path) -> None:
     meter = EstimateMeter(load_protocol(PROTOCOL).protocol)
     meter.overlay_dir = tmp_path
+    now = [100.0]
+    meter.overlay_clock = lambda: now[0]
     meter.calibrate(_frame(grid_frame(thetas=[0.3] * 12, seed=1).image, 0.0), 0.0)
     zero = tmp_path / OVERLAY_ZERO
     assert zero.is_file() and not (tmp_path / OVERLAY_LATEST).exists()
@@ -36,11 +38,13 @@ def test_zero_and_latest_overlays_beside_the_journal(tmp_path: Path) -> None:
     first = latest.stat().st_mtime_ns
     with Image.open(latest) as im:
         assert im.format == "PNG" and im.size == (tilted.shape[1], tilted.shape[0])
-    # Not rewritten within OVERLAY_EVERY_S of run time; rewritten after it.
-    meter.measure(_frame(tilted, 1.0 + 0.5 * OVERLAY_EVERY_S), 0.0)
+    # Not rewritten within OVERLAY_EVERY_S of real time; rewritten after it.
+    now[0] += 0.5 * OVERLAY_EVERY_S
+    meter.measure(_frame(tilted, 2.0), 0.0)
     assert latest.stat().st_mtime_ns == first
     latest.unlink()
-    meter.measure(_frame(tilted, 1.0 + OVERLAY_EVERY_S), 0.0)
+    now[0] += 0.5 * OVERLAY_EVERY_S
+    meter.measure(_frame(tilted, 3.0), 0.0)
     assert latest.is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == [OVERLAY_LATEST, OVERLAY_ZERO]
 

@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_estimate_synth import Look, scaled_look, tile
 
-from labctl.estimate import OK, POOR_FIT, DrumEstimate, estimate_frame
+from labctl.estimate import OK, POOR_FIT, DrumEstimate, DrumTracker, estimate_frame
 from labctl.estimate.drums import FLUID_PDMS_LIMIT_GREY
 
 R = 60.0
@@ -130,3 +130,24 @@ def test_limit_dark_fluid_at_the_pdms_grey_never_lies(seed: int) -> None:
     for d in drums:
         if d.quality == OK:
             assert d.theta_deg is not None and abs(d.theta_deg - theta) < 0.5
+
+
+def test_focus_drift_keeps_every_pile_and_never_lies() -> None:
+    """A run whose focus drifts (blur σ 0.6 → 4 px at 3000 px width, here at 1500 px): the
+    tracker keeps every drum and its pile through the drift — a θ on every frame, flagged
+    ``poor_fit`` once the blur makes it imprecise, never ``suspension`` — and an ``ok`` θ
+    stays within 0.3°."""
+    from test_estimate_scenes import focus_drift
+
+    tracker = DrumTracker()
+    for scene, blur in focus_drift(5, 11, shape=(1000, 1500)):
+        est = tracker.measure(scene.image, stage_angle_deg=0.0)
+        assert len(est.drums) == 12, blur
+        for d in est.drums:
+            t = min(
+                scene.drums, key=lambda t: math.hypot(t.cx - d.center_px[0], t.cy - d.center_px[1])
+            )
+            assert d.quality in (OK, POOR_FIT), (blur, d.quality, d.reason)
+            assert d.theta_deg is not None
+            if d.quality == OK:
+                assert abs(d.theta_deg - t.theta_deg) < 0.3, (blur, d.theta_deg, t.theta_deg)

@@ -467,6 +467,24 @@ def refine_circle(
     )
 
 
+def wall_edge_width(
+    image: NDArray[Any], center_px: tuple[float, float], radius_px: float, rim_radius_px: float
+) -> float:
+    """20–80 % width of a known drum's wall edge in this image, px (the optics' blur now).
+
+    What :class:`DrumCircle` holds as ``edge_width_px``, measured again for a drum whose
+    position is known: the tracker calls it when the focus may have drifted.
+    """
+    img = check_image(image)
+    wall = max(0.0, rim_radius_px - radius_px)
+    width = _wall_edge_width(img, center_px[0], center_px[1], radius_px, wall, 1.0)
+    for _ in range(2):  # the window follows the blur it finds
+        if not math.isfinite(width):
+            break
+        width = _wall_edge_width(img, center_px[0], center_px[1], radius_px, wall, width / 1.683)
+    return width
+
+
 def _wall_edge_width(
     img: NDArray[Any], cx: float, cy: float, r_cav: float, wall_px: float, blur_px: float
 ) -> float:

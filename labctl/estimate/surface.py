@@ -33,10 +33,11 @@ Method (per drum, on the drum's bounding box only)
    measurement. The band is then re-centred on the line with a half-width set by the
    measured edge spread and the residuals, and steps 2–4 run once more.
 5. *Is it a pile?* The step must be sharp (20–80 % width of the mean edge profile below
-   max(2.5 px, 3 % of the radius, 1.8 × the rim edge width)), each side uniform in depth
-   (no depth bin's mean level off by more than 25 % of the contrast: a settling
-   suspension shows clear fluid, haze and sediment), and the fluid not turbid (its pixel
-   noise at most 1.6 × the PDMS noise + 1 grey level).
+   max(2.5 px, 3 % of the radius, 2.5 × the rim edge width: a thin wall blurred by σ spans
+   1.13 σ, a pile's blurred step 1.68 σ), each side uniform in depth (no depth bin's
+   mean level off by more than 25 % of the contrast: a settling suspension shows clear
+   fluid, haze and sediment), and the fluid not turbid (its pixel noise at most 1.6 × the
+   PDMS noise + 1 grey level).
 
 θ is the chord's angle to the image horizontal in degrees, positive when the surface rises
 towards the right of the image (image y points down), before any camera-roll correction.
@@ -1058,7 +1059,7 @@ def measure_surface(
     the cavity); the PDMS just outside it is the reference for "clear" pixel noise.
     ``rim_edge_width_px`` is the 20–80 % width of the rim edge (:class:`DrumCircle`), the
     reference for how sharp a pile surface can be in this image; a surface step wider than
-    1.8 times it (and than 2.5 px and 3 % of the radius) is a settling front.
+    2.5 times it (and than 2.5 px and 3 % of the radius) is a settling front.
     ``window_fraction`` is the share of the chord, centred, whose points are fitted (0.7:
     the central 70 %). Only the drum's bounding box is read. See the module docstring for
     the method and the quality flags; several drums of one frame are measured faster
@@ -1173,7 +1174,7 @@ def _measure_batch(
         assert final is not None
         width_limit = max(2.5, 0.03 * wk.r)
         if wk.edge_ref is not None and math.isfinite(wk.edge_ref):
-            width_limit = max(width_limit, 1.8 * wk.edge_ref)
+            width_limit = max(width_limit, 2.5 * wk.edge_ref)
         if not math.isfinite(final.edge_width):
             why = "no sharp step within the band: no pile surface"
             results[wk.index] = _result(wk, None, None, SUSPENSION, why)

@@ -34,13 +34,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.camera import Frame
-from labctl.estimate.drums import DrumCircle, circle_in_frame, find_drums, refine_circle
+from labctl.estimate.drums import (
+    DrumCircle,
+    circle_in_frame,
+    find_drums,
+    refine_circle,
+    wall_edge_width,
+)
 from labctl.estimate.image import check_image
 from labctl.estimate.surface import (
     MAX_SIGMA_DEG,
     OK,
     OUT_OF_FRAME,
     POOR_FIT,
+    SUSPENSION,
     DrumSpec,
     SurfaceFit,
     measure_surface,
@@ -653,6 +660,15 @@ class DrumTracker:
                 if moved > 0.25:
                     self._confirm(tr, d, self._angle)
                     fit = self._surface(img, tr)
+        if fit.quality == SUSPENSION and math.isfinite(fit.edge_width_px):
+            # A step too diffuse for the rim's sharpness of the frame the drum was found
+            # on: the focus may have drifted since. Measure the rim's sharpness again and,
+            # if it changed, judge the drum by it.
+            width = wall_edge_width(img, tr.center_px, tr.radius_px, tr.rim_radius_px)
+            old = tr.edge_width_px
+            if math.isfinite(width) and not (math.isfinite(old) and abs(width - old) <= 0.2 * old):
+                tr.edge_width_px = width
+                fit = self._surface(img, tr)
         if tr.center_px is None:
             raise AssertionError("unreachable: a measured drum has a centre")
         theta = fit.theta_image_deg
