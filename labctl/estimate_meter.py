@@ -35,6 +35,8 @@ from labctl.quality import Quality
 
 #: Least real time between two ``overlay-latest.png``, seconds.
 OVERLAY_EVERY_S = 5.0
+#: Width of the run's overlays at most, px (drawing and saving one then takes ~0.05 s).
+OVERLAY_WIDTH_PX = 1200
 OVERLAY_ZERO = "overlay-zero.png"
 OVERLAY_LATEST = "overlay-latest.png"
 
@@ -71,7 +73,10 @@ class EstimateMeter:
         from labctl.estimate.overlay import draw_overlay, write_overlay
 
         picture = draw_overlay(
-            frame.pixels, est.drums, window_fraction=self.tracker.window_fraction
+            frame.pixels,
+            est.drums,
+            window_fraction=self.tracker.window_fraction,
+            max_width_px=OVERLAY_WIDTH_PX,
         )
         with contextlib.suppress(OSError):  # a full disk must not stop the measurement
             write_overlay(self.overlay_dir / name, picture)

@@ -14,7 +14,13 @@ from drivers.camera import Frame
 from labctl.errors import UserError
 from labctl.estimate import DrumTracker
 from labctl.estimate.drummap import save_drum_map
-from labctl.estimate_meter import OVERLAY_EVERY_S, OVERLAY_LATEST, OVERLAY_ZERO, EstimateMeter
+from labctl.estimate_meter import (
+    OVERLAY_EVERY_S,
+    OVERLAY_LATEST,
+    OVERLAY_WIDTH_PX,
+    OVERLAY_ZERO,
+    EstimateMeter,
+)
 from labctl.protocol import load_protocol
 
 PROTOCOL = Path(__file__).resolve().parents[1] / "labctl" / "protocols" / "silica-2.68um.toml"
@@ -37,7 +43,7 @@ def test_zero_and_latest_overlays_beside_the_journal(tmp_path: Path) -> None:
     latest = tmp_path / OVERLAY_LATEST
     first = latest.stat().st_mtime_ns
     with Image.open(latest) as im:
-        assert im.format == "PNG" and im.size == (tilted.shape[1], tilted.shape[0])
+        assert im.format == "PNG" and im.size[0] == min(OVERLAY_WIDTH_PX, tilted.shape[1])
     # Not rewritten within OVERLAY_EVERY_S of real time; rewritten after it.
     now[0] += 0.5 * OVERLAY_EVERY_S
     meter.measure(_frame(tilted, 2.0), 0.0)
