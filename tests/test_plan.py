@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_engine import FakeCamera, FakeMeter, FakeStage, ListRecorder, StepLog
 
 from labctl.cli import main
 from labctl.clock import VirtualClock
@@ -22,7 +23,6 @@ from labctl.plan import RigTiming, make_plan, plan_steps, record_frame_times_s
 from labctl.protocol import load_protocol, pile_model
 from labctl.steps import Finish, MakeReady, Step, Stir, build_steps, remaining_steps
 from labctl.store import open_run
-from tests.test_engine import FakeCamera, FakeMeter, FakeStage, ListRecorder, StepLog
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-2.68um.toml")
