@@ -259,7 +259,8 @@ def creep_time_tan_s(
     u, u0, u_c = np.tan(th), math.tan(abs(theta0_rad)), math.tan(theta_c_rad)
     s = creep_time_small_angle_s(u, u0, a, u_c, tau_s)
     d = _tan_correction_s(np.minimum(u, u0), u0, a, u_c, tau_s)
-    return np.asarray(np.where(np.isfinite(s), np.maximum(s - d, 0.0), np.inf), np.float64)
+    with np.errstate(invalid="ignore"):  # inf − inf where the pile never gets there
+        return np.asarray(np.where(np.isfinite(s), np.maximum(s - d, 0.0), np.inf), np.float64)
 
 
 def creep_theta_tan_rad(

@@ -178,6 +178,10 @@ def model_slope_deg_per_decade(
         raise ValueError(f"no creep between {theta_from_deg:g}° and {theta_to_deg:g}°")
     levels = np.linspace(hi, lo, MODEL_LEVELS)
     x = np.log10(creep_time_law_s(law, levels, tc, alpha * peclet, tc, 1.0))
+    if not np.all(np.isfinite(x)):
+        raise ValueError(
+            f"the creep at αPe = {alpha * peclet:.3g} does not reach {theta_to_deg:g}°"
+        )
     grid = np.linspace(float(x[0]), float(x[-1]), MODEL_LEVELS)
     y = np.interp(grid, x, np.degrees(levels))
     return sign * _line(grid, y)[1]
@@ -204,9 +208,12 @@ def alpha_from_slope(
     theta_mid = math.radians(0.5 * (abs(theta_from_deg) + abs(theta_to_deg)))
 
     def g(x: float) -> float:
-        model = model_slope_deg_per_decade(
-            math.exp(x), peclet, theta_c_deg, theta_from_deg, theta_to_deg, law
-        )
+        try:
+            model = model_slope_deg_per_decade(
+                math.exp(x), peclet, theta_c_deg, theta_from_deg, theta_to_deg, law
+            )
+        except ValueError:
+            return -50.0  # so large an α that the creep never gets there: far too shallow
         return math.log(abs(model)) - math.log(s)
 
     lo_x, hi_x = math.log(1e-3), math.log(1e3)
