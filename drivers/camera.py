@@ -69,6 +69,9 @@ def decode_image(raw: bytes) -> NDArray[np.uint8]:
 
     try:
         with Image.open(io.BytesIO(raw)) as img:
+            # A colour JPEG (the D7100's) is decoded straight to its luma channel: libjpeg then
+            # skips chroma decoding and colour conversion, about half the time at 6000 x 4000.
+            img.draft("L", img.size)
             img.load()
             grey = img.convert("L") if img.mode != "L" else img
             return np.asarray(grey, dtype=np.uint8)
