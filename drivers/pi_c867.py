@@ -40,6 +40,10 @@ Why this module is long (about 700 lines): it is one driver whose every call goe
 the same exchange rules (lock, reply timeout, error register read-back, link retries and
 reconnects); the motion rules it shares with the simulated stage are in
 :mod:`drivers.stage` (``MotionLogic``, ``make_ready``).
+
+Why this module is long (about 700 lines): one driver class: the safety checks before the
+wire, the resynchronising session and the error mapping act on the same link state at every
+exchange, so they stay together; the transport itself is pipython's.
 """
 
 from __future__ import annotations

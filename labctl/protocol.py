@@ -10,6 +10,11 @@ within the M-660's 720°/s.
 Every problem is reported as ``FILE: section.key: what is wrong``. Overrides given on the
 command line (``--set record.frames=300``) are applied to the parsed TOML before validation,
 so they are validated exactly like the file.
+
+Why this module is long (about 600 lines): it is the one schema of protocol files: a model
+per section, the checks across sections, and the capture schedules that those checks
+(captures fit in the record, bursts inside it) must compute; the rest of labctl reads
+protocols only through it.
 """
 
 from __future__ import annotations

@@ -66,6 +66,11 @@ the columns whose centres lie on the chord and, at once, over those on its centr
 ``fit_window_fraction`` (70 %). A symmetric PSF moves no light along a column on average,
 so integrating ``DrumLayers.surface`` down each column gives surface heights whose line
 fit over either window is the true chord to rounding error.
+
+Why this module is long (about 1250 lines): one renderer. Every layer (beads, the flowing
+sheet, the free surface, haze, rims, illumination, noise) integrates the same scene geometry
+through the same PSF with the same hash-based texture at any scale, and the layers share the
+per-drum static state and the coverage helpers.
 """
 
 from __future__ import annotations

@@ -46,6 +46,10 @@ evaluates any time from the snapshot before it, so the answer for a time does no
 on which other times were asked before. Motion is only committed up to ``clock.now_s()``
 (a later halt cannot rewrite committed history); the stage axis's history must not be
 pruned beyond the time the world was last advanced to.
+
+Why this module is long (about 650 lines): the world is one physical state (each drum's pile
+angle, its suspension front, its stir history) advanced by one clock and the stage; the laws
+it evaluates live in :mod:`labctl.physics`.
 """
 
 from __future__ import annotations

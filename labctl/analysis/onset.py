@@ -47,6 +47,10 @@ Inputs are arrays of seconds since the tilt ended and degrees; outputs are in de
 seconds. Points after |θ| first falls below ``TAIL_FRACTION`` of its early value are not
 used (the pile is flat there and only the estimates' noise is left; the creep law's
 exponential approach to 0 before that is part of the fit).
+
+Why this module is long (about 600 lines): one numerical method. The model, its Jacobian,
+the profiled least squares and the intervals share one parameter layout and one grid; apart,
+each part would need the others' internals.
 """
 
 from __future__ import annotations

@@ -31,6 +31,10 @@ grey, in inverted contrast) leaves only a thin rim ring: such a drum may be miss
 pile classed a suspension (about 3 in 40 clear piles in that band), or a wrong circle
 found whose θ is then flagged ``poor_fit``; a θ reported ``ok`` stays right.
 ``tests/test_estimate_robust.py`` holds this limit.
+
+Why this module is long (about 750 lines): drum finding is one pipeline (coarse circle
+search, candidate selection, sub-pixel rim and cavity fits) whose stages hand each other
+private geometry; its face is :func:`find_drums`.
 """
 
 from __future__ import annotations

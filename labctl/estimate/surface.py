@@ -58,6 +58,12 @@ positions) is kept from one frame to the next while the drums stay put.
 Assumptions where the spec is silent: gravity points down the image within ±45° (the roll
 is small); the fluid side of the surface is clearer than the pile side; one chord per
 drum (a flat pile surface, not a heap).
+
+Why this module is long (about 1250 lines): the surface is measured for all drums of a frame
+in one batch (one vectorised pass per stage, which is what makes a 6000 × 4000 frame take
+milliseconds), so the coarse line, the profiles, the edge fit and the judgement share the
+batch's padded arrays and plan. Split by stage, those private layouts would cross modules;
+the stages are the numbered steps above.
 """
 
 from __future__ import annotations

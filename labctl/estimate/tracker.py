@@ -21,6 +21,10 @@ weighted mean against their σ below the 99 % quantile, Wilson–Hilferty approx
 one global roll is applied, otherwise each drum gets its own.
 
 Angles are degrees, positions pixels of the frame the tracker is fed.
+
+Why this module is long (about 850 lines): :class:`DrumTracker` is one state machine over a
+run (drum identities, the stage axis, the roll calibration, re-detection after a move, focus
+checks), and each of its steps reads and updates that one state.
 """
 
 from __future__ import annotations
