@@ -93,9 +93,17 @@ def test_resume_finishes_the_record_into_the_same_file(interrupted: Path, tmp_pa
         assert np.array_equal(av.theta_deg[:kept], kept_theta, equal_nan=True)
         assert [av.frame(i) for i in range(kept)] == kept_frames
         assert np.all(np.diff(av.time_s) > 0)  # one time axis, from the original tilt
-        # The resumed captures keep the run's schedule (spaced by the lab camera's cycle).
+        # The resumed captures keep the run's schedule. A frame the plan placed before the
+        # record could go on (the killed run had taken it, but its write died with the
+        # process) is taken as soon as the camera allows; every later one at its planned time.
         planned = planned_record_times(run.protocol_text)
-        assert np.allclose(av.time_s[-10:], planned[-10:])
+        cycle_s = load_lab("sim").lab.camera.capture_cycle_s
+        t = av.time_s
+        assert t[kept] >= planned[kept] - 1e-6
+        expected = [float(t[kept])]
+        for i in range(kept + 1, FRAMES):
+            expected.append(max(float(planned[i]), expected[-1] + cycle_s))
+        assert np.allclose(t[kept:], expected)
         messages = [(e.step, e.message) for e in run.events]
         i_resume = next(i for i, (step, _m) in enumerate(messages) if step == "resume")
         assert "no frame invented" in messages[i_resume][1]

@@ -148,6 +148,29 @@ class RunWriter:
             start_time=None,
         )
 
+    def _bind(
+        self,
+        path: Path,
+        protocol_text: str,
+        provenance: dict[str, Any],
+        n_drums: int,
+        durable: bool,
+    ) -> None:
+        """The run's identity and where its parts live, for a new run and a continued one."""
+        self.run_id = path.stem
+        self.protocol_text = protocol_text
+        self.n_drums = n_drums
+        self.out_dir = path.parent
+        self.path = path
+        self.run_dir = run_dir_path(path)
+        self.journal_path = self.run_dir / JOURNAL_NAME
+        self.stats = WriterStats()
+        self.provenance = provenance
+        self.simulated = provenance.get("seed") is not None
+        self._durable = durable
+        self._structure_note = structure_note_text()
+        self._reserve_path = self.run_dir / RESERVE_NAME
+
     def _open(
         self,
         run_id: str,
@@ -170,19 +193,7 @@ class RunWriter:
             raise ValueError(f"n_drums must be a positive int, got {n_drums!r}")
         if reserve_bytes < 0:
             raise ValueError("reserve_bytes must be >= 0")
-        self.run_id = run_id
-        self.protocol_text = protocol_text
-        self.n_drums = n_drums
-        self.out_dir = out_dir
-        self.path = run_file_path(self.out_dir, run_id)
-        self.run_dir = run_dir_path(self.path)
-        self.journal_path = self.run_dir / JOURNAL_NAME
-        self.stats = WriterStats()
-        self.provenance = provenance
-        self.simulated = provenance.get("seed") is not None
-        self._durable = durable
-        self._structure_note = structure_note_text()
-        self._reserve_path = self.run_dir / RESERVE_NAME
+        self._bind(run_file_path(out_dir, run_id), protocol_text, provenance, n_drums, durable)
         self._state = "open"
         self._av: AvalancheState | None = None
         self._n_avalanches = 0
@@ -272,19 +283,7 @@ class RunWriter:
             protocol_text, n_drums = src.protocol_text, src.n_drums
             frames_total = src.n_frames
         w = cls.__new__(cls)
-        w.run_id = p.stem
-        w.protocol_text = protocol_text
-        w.n_drums = n_drums
-        w.out_dir = p.parent
-        w.path = p
-        w.run_dir = run_dir_path(p)
-        w.journal_path = w.run_dir / JOURNAL_NAME
-        w.stats = WriterStats()
-        w.provenance = provenance
-        w.simulated = provenance.get("seed") is not None
-        w._durable = True
-        w._structure_note = structure_note_text()
-        w._reserve_path = w.run_dir / RESERVE_NAME
+        w._bind(p, protocol_text, provenance, n_drums, durable=True)
         w._av = None
         w._frames_total = frames_total
         w._status = "running"
