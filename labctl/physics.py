@@ -80,6 +80,14 @@ def peclet_number(diameter_m: float, delta_rho_kg_m3: float, temperature_k: floa
     return m * GRAVITY_M_S2 * diameter_m / (BOLTZMANN_J_K * temperature_k)
 
 
+def peclet_range(peclet: float, diameter_um: float, diameter_sd_um: float) -> tuple[float, float]:
+    """Pe at the diameter's spread, (Pe(d − sd), Pe(d + sd)): Pe ∝ d⁴ (mass d³ times lift d)."""
+    return (
+        peclet * ((diameter_um - diameter_sd_um) / diameter_um) ** 4,
+        peclet * ((diameter_um + diameter_sd_um) / diameter_um) ** 4,
+    )
+
+
 def gravitational_length_m(
     diameter_m: float, delta_rho_kg_m3: float, temperature_k: float
 ) -> float:

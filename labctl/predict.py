@@ -43,12 +43,11 @@ CURVE_POINTS = 60
 def _models(p: Protocol) -> tuple[physics.PileModel, list[physics.PileModel]]:
     """The nominal model and the corners of the band (α, θ_c, Pe at their limits)."""
     nominal = pile_model(p)
-    d, sd = p.batch.diameter_um, p.batch.diameter_sd_um
+    pe_limits = physics.peclet_range(nominal.peclet, p.batch.diameter_um, p.batch.diameter_sd_um)
     corners = []
     for alpha in ALPHA_RANGE:
         for dtc in (-THETA_C_BAND_DEG, THETA_C_BAND_DEG):
-            for dd in (-sd, sd):
-                pe = nominal.peclet * ((d + dd) / d) ** 4
+            for pe in pe_limits:
                 theta_c = math.radians(max(p.theta_c_deg + dtc, 0.1))
                 corners.append(
                     physics.PileModel(
@@ -194,11 +193,12 @@ def predict(p: Protocol, angles_deg: tuple[float, ...] = ()) -> Prediction:
     t = np.union1d(t, capture_times_s(p.record)[:: max(1, p.record.frames // CURVE_POINTS)])
     curve = np.degrees(nominal.curve_rad(t, start))
     band = np.degrees(np.array([m.curve_rad(t, start) for m in corners]))
-    d, sd = p.batch.diameter_um, p.batch.diameter_sd_um
     return Prediction(
         batch=p.batch.name,
         peclet=nominal.peclet,
-        peclet_range=(nominal.peclet * ((d - sd) / d) ** 4, nominal.peclet * ((d + sd) / d) ** 4),
+        peclet_range=physics.peclet_range(
+            nominal.peclet, p.batch.diameter_um, p.batch.diameter_sd_um
+        ),
         tau_s=nominal.tau_s,
         theta_start_deg=theta0,
         theta_c_deg=p.theta_c_deg,

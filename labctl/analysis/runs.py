@@ -455,8 +455,7 @@ def analyze_run(path: str, with_heatmap: bool = True) -> RunResult:
         b = proto.batch
         d_m = b.diameter_um * 1e-6
         peclet = physics.peclet_number(d_m, proto.delta_rho_kg_m3, b.temperature_k)
-        d, sd = b.diameter_um, b.diameter_sd_um
-        pe_range = (peclet * ((d - sd) / d) ** 4, peclet * ((d + sd) / d) ** 4)
+        pe_range = physics.peclet_range(peclet, b.diameter_um, b.diameter_sd_um)
         avalanches = tuple(
             analyze_avalanche(av, proto, peclet, with_heatmap) for av in run.avalanches
         )
