@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from labctl.atomic import write_atomic
 from labctl.clock import Clock, WallClock
 from labctl.errors import UserError
 
@@ -268,7 +269,6 @@ def wall_now_s() -> float:
 
 def _write_report(device: Device, report: StopReport) -> None:
     _, path = _paths(device)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
     doc = {
         "pid": report.pid,
         "ok": report.ok,
@@ -277,9 +277,7 @@ def _write_report(device: Device, report: StopReport) -> None:
         "wall_time_s": report.wall_time_s,
     }
     with contextlib.suppress(OSError):
-        tmp.write_text(json.dumps(doc) + "\n")
-        tmp.chmod(0o666)
-        os.replace(tmp, path)
+        write_atomic(path, (json.dumps(doc) + "\n").encode(), mode=0o666)
 
 
 def read_report(device: Device) -> StopReport | None:

@@ -44,6 +44,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from labctl.atomic import write_atomic
+
 PROGRESS_NAME = "progress.json"
 SNAPSHOT_NAME = "latest-frame.jpg"
 OVERLAY_NAME = "overlay-latest.png"
@@ -82,20 +84,6 @@ def parse_utc(text: object) -> dt.datetime | None:
     except ValueError:
         return None
     return when if when.tzinfo is not None else None
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data`` so that a reader sees the old or the new file, never a
-    part (``OSError`` propagates; the temporary file is removed)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
 
 
 def process_start_ticks(pid: int) -> int | None:

@@ -47,6 +47,7 @@ import numpy as np
 
 from drivers.camera import Frame
 from drivers.errors import DeviceError
+from labctl.atomic import write_atomic
 from labctl.engine import (
     STAGE_REFUSALS,
     Calibration,
@@ -65,7 +66,7 @@ from labctl.notify import Notice
 from labctl.notify import send as send_notice
 from labctl.ownership import AT_REST_TIMEOUT_S, Claim, claims, lab_devices
 from labctl.plan import Plan
-from labctl.progress import ProgressPublisher, calibration_name, write_atomic
+from labctl.progress import ProgressPublisher, calibration_name
 from labctl.protocol import LoadedProtocol, Protocol
 from labctl.report import ShowsTiming
 from labctl.rig import Rig, build_rig

@@ -15,9 +15,9 @@ then a rename), so a reader such as a live web page never sees half a file.
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, ImageDraw, ImageFont
 
+from labctl.atomic import write_atomic
 from labctl.estimate.tracker import DrumEstimate
 from labctl.quality import Quality
 
@@ -118,13 +119,7 @@ def write_overlay(path: str | os.PathLike[str], overlay: Image.Image) -> Path:
     """Save ``overlay`` as PNG at ``path``, replacing any old file atomically."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".overlay-", suffix=".png", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            overlay.save(fh, format="PNG", compress_level=1)  # 4× faster than the default
-        os.chmod(tmp, 0o644)  # readable like any file written here (mkstemp makes it 0600)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    png = io.BytesIO()
+    overlay.save(png, format="PNG", compress_level=1)  # 4× faster than the default
+    write_atomic(target, png.getvalue(), mode=0o644)
     return target
