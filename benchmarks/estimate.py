@@ -19,7 +19,8 @@ drum, then the strongest straight line of ``hough_line`` at 0.1° steps.
 Speed is frames per second of ``DrumTracker.measure`` on a decoded frame with 12 drums in
 steady state (after the drums were found: stage at rest, no re-detection), single-threaded,
 at the renderer's default scale (1500 × 1000, drums 64 px across; target ≤ 10 ms per frame),
-at 6000 × 4000 (target ≥ 10 frames/s) and at 1920 × 1080; the best of several rounds is
+at 6000 × 4000 (target ≥ 10 frames/s) and at 1920 × 1080, and at 6000 × 4000 from the
+camera's JPEG bytes, grey and colour (decoding included); the best of several rounds is
 printed, being the least disturbed by other work on the machine. Targets are printed,
 never asserted. scikit-image is only needed here (the ``bench`` extra); labctl never
 imports it.
@@ -287,29 +288,68 @@ def accuracy_styles(seeds: int) -> None:
         )
 
 
-def speed_jpeg(frames: int) -> None:
-    """Frames/s at 6000 × 4000 as the camera delivers them: JPEG bytes in, θ out."""
-    from drivers.camera import decode_image
+def camera_jpegs(img: NDArray[np.uint8], quality: int = 95) -> list[tuple[str, bytes]]:
+    """The frame as the cameras deliver it, at fine quality: the grey JPEG of the simulated
+    camera, and a colour one as the D7100 writes it (YCbCr with the chroma subsampled 4:2:2,
+    the grey scene under a slight warm tint)."""
+    import io
+
+    from PIL import Image
+
     from simulators.sim_camera import encode_jpeg
 
+    tint = np.array([1.04, 1.0, 0.93], dtype=np.float32)
+    rgb = np.clip(img[:, :, None] * tint + 0.5, 0, 255).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality, subsampling="4:2:2")
+    return [("grey", encode_jpeg(img, quality)), ("colour 4:2:2", buf.getvalue())]
+
+
+def huffman_only_s(raw: bytes) -> float:
+    """Seconds to decode ``raw`` at 1/8 scale: libjpeg still Huffman-decodes every
+    coefficient of the frame, so no exact decode of the whole frame is faster."""
+    import io
+
+    from PIL import Image
+
+    t0 = time.perf_counter()
+    with Image.open(io.BytesIO(raw)) as im:
+        im.draft("L", (im.size[0] // 8, im.size[1] // 8))
+        im.load()
+    return time.perf_counter() - t0
+
+
+def speed_jpeg(frames: int) -> None:
+    """Frames/s at 6000 × 4000 as the camera delivers them: JPEG bytes in, θ out.
+
+    Each frame is a new :class:`Frame` holding only the camera's bytes; decode is its
+    ``pixels`` (Pillow: a colour JPEG decoded to its luma only), θ the tracker's
+    steady-state ``measure`` of it. The best of ``frames`` frames is printed, and beside
+    the decode the Huffman decoding alone it contains (the floor of any exact decode).
+    """
+    from drivers.camera import Frame
+
     img = render_frame(3.0, 1.0, 1)[0]
-    raw = encode_jpeg(img, 95)
-    tracker = DrumTracker()
-    tracker.measure(decode_image(raw), stage_angle_deg=0.0)
-    t_dec = t_all = math.inf
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        pixels = decode_image(raw)
-        t1 = time.perf_counter()
-        tracker.measure(pixels, stage_angle_deg=0.0)
-        t2 = time.perf_counter()
-        t_dec, t_all = min(t_dec, t1 - t0), min(t_all, t2 - t0)
-    verdict = "meets" if 1 / t_all >= TARGET_FPS else "misses"
-    print(
-        f"  6000 × 4000 JPEG ({len(raw) / 1e6:.1f} MB, quality 95): decode "
-        f"{1e3 * t_dec:.0f} ms + θ {1e3 * (t_all - t_dec):.0f} ms = {1 / t_all:.1f} frames/s "
-        f"({verdict} ≥ {TARGET_FPS:.0f})"
-    )
+    for name, raw in camera_jpegs(img):
+        tracker = DrumTracker()
+        tracker.measure(Frame(raw=raw, time_s=0.0, seq=0), stage_angle_deg=0.0)
+        t_dec = t_all = t_huff = math.inf
+        for k in range(frames):
+            t0 = time.perf_counter()
+            frame = Frame(raw=raw, time_s=float(k), seq=k + 1)
+            frame.pixels  # noqa: B018 (the decode, timed on its own)
+            t1 = time.perf_counter()
+            tracker.measure(frame, stage_angle_deg=0.0)
+            t2 = time.perf_counter()
+            t_dec, t_all = min(t_dec, t1 - t0), min(t_all, t2 - t0)
+            t_huff = min(t_huff, huffman_only_s(raw))
+        verdict = "meets" if 1 / t_all >= TARGET_FPS else "misses"
+        print(
+            f"  6000 × 4000 {name} JPEG ({len(raw) / 1e6:.1f} MB, quality 95): decode "
+            f"{1e3 * t_dec:.0f} ms (Huffman alone {1e3 * t_huff:.0f}) + θ "
+            f"{1e3 * (t_all - t_dec):.0f} ms = {1 / t_all:.1f} frames/s "
+            f"({verdict} ≥ {TARGET_FPS:.0f})"
+        )
 
 
 def speed(
