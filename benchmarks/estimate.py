@@ -233,15 +233,16 @@ def accuracy_styles(seeds: int) -> None:
 
     print(f"\nadversarial scenes, 3000 × 2000, 12 drums, {seeds} frames per style")
     head = (
-        f"  {'style':<15} {'ok':>7} {'+poor':>5} {'RMS °':>7} {'max °':>6} {'err/σ':>6} "
-        f"{'cut ok':>6} {'fps':>5} | {'Hough RMS':>9} {'max °':>6}"
+        f"  {'style':<15} {'ok':>7} {'+poor':>5} {'+none':>5} {'RMS °':>7} {'max °':>6} "
+        f"{'all °':>6} {'err/σ':>6} {'cut ok':>6} {'fps':>5} | {'Hough RMS':>9} {'max °':>6}"
     )
     print(head)
     for name in STYLES:
         ok_err: list[float] = []
+        all_err: list[float] = []
         z: list[float] = []
         base: list[float] = []
-        n_meas = n_poor = cut_ok = 0
+        n_meas = n_poor = n_none = cut_ok = 0
         n_truth = 0
         t_frame = math.inf
         for seed in range(seeds):
@@ -263,6 +264,7 @@ def accuracy_styles(seeds: int) -> None:
                 ]
                 n_truth += t.measurable
                 if not near:
+                    n_none += t.measurable
                     continue
                 d = near[0]
                 if not t.measurable:
@@ -270,21 +272,85 @@ def accuracy_styles(seeds: int) -> None:
                     continue
                 if d.theta_deg is not None and d.sigma_deg:
                     z.append((d.theta_deg - t.theta_deg) / d.sigma_deg)
+                if d.theta_deg is not None:
+                    all_err.append(d.theta_deg - t.theta_deg)
                 if d.quality == "ok" and d.theta_deg is not None:
                     n_meas += 1
                     ok_err.append(d.theta_deg - t.theta_deg)
                 elif d.theta_deg is not None:
                     n_poor += 1
+                else:
+                    n_none += 1
                 circle = DrumCircle(d.center_px, d.radius_px, d.radius_px, 0.0, 1.0, True)
                 b = baseline_theta(img, circle)
                 if b is not None:
                     base.append(b - t.theta_deg)
         rms, _, mx, _ = _stats(ok_err)
+        arms, _, _, _ = _stats(all_err)
         brms, _, bmx, _ = _stats(base)
         zr = float(np.sqrt(np.mean(np.square(z)))) if z else math.nan
         print(
-            f"  {name:<15} {n_meas:>3}/{n_truth:<3} {n_poor:>5} {rms:7.3f} {mx:6.3f} {zr:6.2f} "
-            f"{cut_ok:>6} {1 / t_frame:5.1f} | {brms:9.3f} {bmx:6.2f}"
+            f"  {name:<15} {n_meas:>3}/{n_truth:<3} {n_poor:>5} {n_none:>5} {rms:7.3f} {mx:6.3f} "
+            f"{arms:6.3f} {zr:6.2f} {cut_ok:>6} {1 / t_frame:5.1f} | {brms:9.3f} {bmx:6.2f}"
+        )
+
+
+def accuracy_limits(seeds: int) -> None:
+    """What limits the style table: the sharp and defocus styles with one thing removed.
+
+    The same scenes (same drums, surfaces and noise) with the pile's bead texture at 0,
+    10 and 20 (the styles') grey levels σ, its grain (bead) size halved and doubled, and
+    without the saltating grains above the surface. Texture at the surface and grains just
+    above it move the edge the estimator sees the way a rougher surface would, so the error
+    follows them; RMS is over every drum given a θ (``ok`` or ``poor_fit``).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from dataclasses import replace
+
+    from test_estimate_scenes import STYLES, style_frame
+
+    from drivers.camera import decode_image
+
+    print(f"\nwhat limits accuracy, 3000 × 2000, {seeds} frames each")
+    print(
+        f"  {'style':<8} {'texture σ':>9} {'grain px':>8} {'saltating':>9} {'ok':>7} "
+        f"{'RMS °':>7} {'max °':>6}"
+    )
+    rows = [
+        ("sharp", 20.0, 3.0, 6),
+        ("sharp", 10.0, 3.0, 6),
+        ("sharp", 0.0, 3.0, 6),
+        ("sharp", 20.0, 1.5, 6),
+        ("sharp", 20.0, 6.0, 6),
+        ("sharp", 20.0, 3.0, 0),
+        ("sharp", 0.0, 3.0, 0),
+        ("defocus", 20.0, 3.0, 6),
+        ("defocus", 0.0, 3.0, 6),
+        ("defocus", 20.0, 3.0, 0),
+        ("defocus", 0.0, 3.0, 0),
+    ]
+    for style, tex, grain, salt in rows:
+        errs: list[float] = []
+        n_ok = n_truth = 0
+        spoil = replace(STYLES[style], texture=tex, grain_px=grain, saltating=salt)
+        for seed in range(seeds):
+            sc = style_frame(spoil, seed)
+            assert sc.jpeg is not None
+            est = DrumTracker().measure(decode_image(sc.jpeg), stage_angle_deg=0.0)
+            for t in sc.drums:
+                near = [
+                    d
+                    for d in est.drums
+                    if math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy) < 0.5 * t.radius
+                ]
+                n_truth += 1
+                if near and near[0].theta_deg is not None:
+                    errs.append(near[0].theta_deg - t.theta_deg)
+                    n_ok += near[0].quality == "ok"
+        rms, _, mx, _ = _stats(errs)
+        print(
+            f"  {style:<8} {tex:9.0f} {grain:8.1f} {salt:9d} {n_ok:>3}/{n_truth:<3} "
+            f"{rms:7.3f} {mx:6.3f}"
         )
 
 
@@ -404,7 +470,8 @@ def main() -> None:
     args = ap.parse_args()
     quick = args.quick
     if args.styles:
-        accuracy_styles(1 if quick else 3)
+        accuracy_styles(1 if quick else 5)
+        accuracy_limits(1 if quick else 3)
         return
     if not args.speed:
         thetas = (
@@ -419,7 +486,8 @@ def main() -> None:
             [1] if quick else [1, 2],
         )
         accuracy_synth(8 if quick else 30)
-        accuracy_styles(1 if quick else 3)
+        accuracy_styles(1 if quick else 5)
+        accuracy_limits(1 if quick else 3)
     speed_all(quick)
 
 

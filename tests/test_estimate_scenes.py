@@ -63,9 +63,11 @@ class Spoil:
     (scaled with the frame), levels 0–255.
 
     ``blur_px`` Gaussian defocus σ; ``noise`` pixel noise σ; ``fluid``/``pile`` the phase
-    levels; ``texture`` grain texture σ; ``invert``: dark fluid, bright pile (and PDMS
-    and wall swapped accordingly); ``tint`` RGB gains (a colour frame); ``vignette``
-    darkening at the corners (share); ``gradient`` linear illumination ± share;
+    levels; ``texture`` grain texture σ; ``grain_px`` its grain (bead) size (3 px: a
+    2.4 µm bead at 1.27 px/µm, the 100 µm drum 127 px across); ``invert``: dark fluid,
+    bright pile (and PDMS and wall swapped accordingly); ``tint`` RGB gains (a colour
+    frame); ``vignette`` darkening at the corners (share); ``gradient`` linear illumination ± share;
+    ``saltating`` dark grains just above each surface (1.5–12 px);
     ``dust`` soft dark spots on the optics; ``bubbles`` drums with an air bubble in the
     fluid; ``cut``: the grid shifted so the outer drums leave the frame; ``jpeg_quality``
     re-encoding quality (``None``: raw pixels).
@@ -76,6 +78,8 @@ class Spoil:
     fluid: float = 200.0
     pile: float = 80.0
     texture: float = 20.0
+    grain_px: float = 3.0
+    saltating: int = 6
     invert: bool = False
     tint: tuple[float, float, float] | None = None
     vignette: float = 0.0
@@ -180,10 +184,10 @@ def style_frame(
         pdms=pdms,
         wall_px=max(1.0, 2.0 * f),
         texture_std=sp.texture,
-        grain_px=max(1.0, 3.0 * f),
+        grain_px=max(1.0, sp.grain_px * f),
         roughness_px=0.3 * f,
         roughness_corr_px=max(0.5, 2.0 * f),
-        saltating=6,
+        saltating=sp.saltating,
         gradient=0.0,
         blur_px=0.0,
         noise=0.0,
