@@ -385,6 +385,37 @@ def huffman_only_s(raw: bytes) -> float:
     return time.perf_counter() - t0
 
 
+def focus_sweep(seeds: int) -> None:
+    """The sharp style defocused step by step (blur σ in px at 3000 px width, as a focus
+    drift goes): drums ``ok``, their RMS and max |error|, and how many ``ok`` are off by
+    more than 0.3°."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_estimate_scenes import STYLES, style_frame
+
+    from drivers.camera import decode_image
+
+    print(f"\nfocus drift, sharp style, 3000 × 2000, {seeds} frames each")
+    print(f"  {'blur px':>7} {'ok':>7} {'RMS °':>7} {'max °':>6} {'> 0.3°':>6}")
+    for blur in (0.6, 0.8, 1.0, 1.2, 1.5, 1.7, 2.0, 2.5):
+        errs: list[float] = []
+        n_truth = 0
+        for seed in range(seeds):
+            sc = style_frame(STYLES["sharp"], seed, blur_px=blur)
+            assert sc.jpeg is not None
+            est = DrumTracker().measure(decode_image(sc.jpeg), stage_angle_deg=0.0)
+            for t in sc.drums:
+                n_truth += 1
+                d = min(
+                    est.drums,
+                    key=lambda d: math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy),
+                )
+                if d.quality == "ok" and d.theta_deg is not None:
+                    errs.append(d.theta_deg - t.theta_deg)
+        rms, _, mx, n = _stats(errs)
+        wrong = sum(abs(e) > 0.3 for e in errs)
+        print(f"  {blur:7.1f} {n:>3}/{n_truth:<3} {rms:7.3f} {mx:6.3f} {wrong:>6}")
+
+
 def speed_jpeg(frames: int) -> None:
     """Frames/s at 6000 × 4000 as the camera delivers them: JPEG bytes in, θ out.
 
@@ -472,6 +503,7 @@ def main() -> None:
     if args.styles:
         accuracy_styles(1 if quick else 5)
         accuracy_limits(1 if quick else 3)
+        focus_sweep(1 if quick else 5)
         return
     if not args.speed:
         thetas = (
@@ -488,6 +520,7 @@ def main() -> None:
         accuracy_synth(8 if quick else 30)
         accuracy_styles(1 if quick else 5)
         accuracy_limits(1 if quick else 3)
+        focus_sweep(1 if quick else 5)
     speed_all(quick)
 
 

@@ -151,3 +151,30 @@ def test_focus_drift_keeps_every_pile_and_never_lies() -> None:
             assert d.theta_deg is not None
             if d.quality == OK:
                 assert abs(d.theta_deg - t.theta_deg) < 0.3, (blur, d.theta_deg, t.theta_deg)
+
+
+def test_slight_defocus_is_still_measured() -> None:
+    """A slight defocus (blur σ 1 px at 3000 px width, where a focus drift starts) keeps
+    the drums ``ok`` and precise: the edge is read at its level crossing, which the bead
+    texture moves half as much as a fitted blurred step does. (With the step fitted from a
+    blur of 1 px, 18 of 60 such drums came out ``ok``, one of them 0.49° off.)"""
+    from dataclasses import replace
+
+    from test_estimate_scenes import STYLES, style_frame
+
+    errs = []
+    n_ok = 0
+    for seed in (1, 2):
+        sc = style_frame(replace(STYLES["sharp"], blur_px=1.0), seed)
+        est = DrumTracker().measure(sc.image, stage_angle_deg=0.0)
+        for t in sc.drums:
+            d = min(
+                est.drums, key=lambda d: math.hypot(t.cx - d.center_px[0], t.cy - d.center_px[1])
+            )
+            if d.quality == OK:
+                assert d.theta_deg is not None
+                n_ok += 1
+                errs.append(d.theta_deg - t.theta_deg)
+    assert n_ok >= 20, n_ok
+    assert max(abs(e) for e in errs) < 0.3
+    assert float(np.sqrt(np.mean(np.square(errs)))) < 0.15

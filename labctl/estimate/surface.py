@@ -97,6 +97,11 @@ QUALITIES = (OK, SUSPENSION, OUT_OF_FRAME, POOR_FIT)
 
 #: Fits with σθ above this are flagged ``poor_fit``, degrees.
 MAX_SIGMA_DEG = 0.15
+#: The same for a blurred edge (blur σ above 1 px): grains just above the surface become
+#: bumps of its edge, whose errors have heavier tails than σ says, so a blurred drum must
+#: be more precise to be called ``ok`` (measured: no ``ok`` error above 0.3° at blurs of
+#: 0.6–5 px at 3000 px width with this limit, several with 0.15°).
+MAX_SIGMA_BLURRED_DEG = 0.12
 #: Otsu effectiveness below which the drum interior is not two phases (a single Gaussian
 #: population gives 2/π ≈ 0.64).
 MIN_TWO_PHASE_ETA = 0.72
@@ -716,8 +721,11 @@ def _fine_all(
 _WIDTH_PER_SIGMA = 1.683
 #: Offset of the EDGE_LEVEL crossing from a blurred step's 50 % point, in σ of the blur.
 _LEVEL_Z = 0.5244  # Φ⁻¹(0.7)
+#: Shift of the EDGE_LEVEL crossing of a blurred step per σ of the blur when the pile's
+#: level moves by t of the contrast, per t: (1 − level)/φ(Φ⁻¹(level)).
+_CROSS_TEXTURE = (1.0 - EDGE_LEVEL) / (math.exp(-0.5 * _LEVEL_Z**2) / math.sqrt(2.0 * math.pi))
 #: Blur (σ, px) from which the edges are fitted with the whole blurred profile.
-_FIT_BLUR_PX = 1.0
+_FIT_BLUR_PX = 2.0
 
 
 def _erf(x: Floats) -> Floats:
@@ -908,9 +916,15 @@ def _profiles(
     # texture's spread beside the band adds (σ_t √π σ)² to every column of such a drum.
     with np.errstate(invalid="ignore", divide="ignore"):
         tex = row_robust_scale(dev / delta, dev_ok & np.isfinite(delta), floor=0.0)
-    s_var = (
-        s_var + np.where(blur >= _FIT_BLUR_PX, (tex * math.sqrt(math.pi) * blur) ** 2, 0.0)[:, None]
+    # A level crossing moves by (1 − level)/φ(z)·σ·t for the same offset; within about a
+    # pixel of a sharp edge the texture still shows in the column's own residuals, so only
+    # the blur beyond 1 px (in quadrature) hides it.
+    absorb2 = np.where(
+        blur >= _FIT_BLUR_PX,
+        math.pi * blur**2,
+        _CROSS_TEXTURE**2 * np.maximum(blur**2 - 1.0, 0.0),
     )
+    s_var = s_var + (tex**2 * absorb2)[:, None]
     slope_var = (xc2 * np.where(use_v, s_var, 0.0)).sum(axis=1) * corr / xc2.sum(axis=1) ** 2
     slope_sigma = SIGMA_SCALE * np.sqrt(slope_var)
     col_mid = c0 + 0.5 * (n_cols - 1)
@@ -1240,8 +1254,9 @@ def _judge(wk: _Work, lay: _Layering) -> SurfaceFit:
     if final.inlier_fraction < 0.6:
         why = f"only {final.inlier_fraction:.0%} of the edge points fit"
         return _result(wk, theta_deg, sigma_deg, POOR_FIT, why)
-    if sigma_deg > MAX_SIGMA_DEG:
-        why = f"σθ = {sigma_deg:.2f}° exceeds {MAX_SIGMA_DEG}°"
+    max_sigma = MAX_SIGMA_DEG if wk.blur_px <= 1.0 else MAX_SIGMA_BLURRED_DEG
+    if sigma_deg > max_sigma:
+        why = f"σθ = {sigma_deg:.2f}° exceeds {max_sigma}°"
         return _result(wk, theta_deg, sigma_deg, POOR_FIT, why)
     area_sigma_deg = math.degrees(final.theta_area_sigma)
     if theta_area_deg is not None and abs(theta_area_deg - theta_deg) > max(

@@ -47,7 +47,7 @@ from labctl.estimate.drums import (
 )
 from labctl.estimate.image import check_image
 from labctl.estimate.surface import (
-    MAX_SIGMA_DEG,
+    MAX_SIGMA_BLURRED_DEG,
     OK,
     OUT_OF_FRAME,
     POOR_FIT,
@@ -652,7 +652,7 @@ class DrumTracker:
                 OUT_OF_FRAME,
                 reason="drum not in view",
             )
-        imprecise = fit.sigma_deg is not None and fit.sigma_deg > MAX_SIGMA_DEG
+        imprecise = fit.sigma_deg is not None and fit.sigma_deg > MAX_SIGMA_BLURRED_DEG
         if fit.quality == POOR_FIT and not imprecise:
             # A quality flag trips (not a mere large σ, as of a defocused frame, which no
             # rim can mend): re-fit the rim in place and measure again.
