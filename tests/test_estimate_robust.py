@@ -178,3 +178,23 @@ def test_slight_defocus_is_still_measured() -> None:
     assert n_ok >= 20, n_ok
     assert max(abs(e) for e in errs) < 0.3
     assert float(np.sqrt(np.mean(np.square(errs)))) < 0.15
+
+
+def test_bead_texture_at_the_surface_is_read_against_the_columns_own_pile() -> None:
+    """Sharp frames of 2.4 µm beads (3 px grains, texture σ 20 on a contrast of 120): the
+    crossing read against each column's own pile level just below the edge. Two fixed
+    frames, 24 drums: RMS 0.089°, below 0.10° (read against the chord's mean pile level
+    instead: 0.112° on these frames), every drum ``ok``."""
+    from test_estimate_scenes import style_frame
+
+    errs = []
+    for seed in (20, 21):
+        sc = style_frame("sharp", seed)
+        est = DrumTracker().measure(sc.image, stage_angle_deg=0.0)
+        for t in sc.drums:
+            d = min(
+                est.drums, key=lambda d: math.hypot(t.cx - d.center_px[0], t.cy - d.center_px[1])
+            )
+            assert d.quality == OK and d.theta_deg is not None, d.reason
+            errs.append(d.theta_deg - t.theta_deg)
+    assert float(np.sqrt(np.mean(np.square(errs)))) < 0.10

@@ -17,13 +17,18 @@ Method (per drum, on the drum's bounding box only)
    f = (I − I_pile)/(I_fluid − I_pile).
 3. *Edge position per column.* The edge is a downward crossing of the level f = 0.7 (30 %
    of the way into the pile), interpolated linearly; of several crossings (a grain above
-   the surface, a bright bead below it) the one with the largest local step wins. The
-   crossing sits on the fluid side of the step because the fluid is clear while the pile
-   carries bead texture, which is what limits the precision; under a linear blur the
-   iso-level is parallel to the surface, so its constant offset (≈ 0.5 σ of the blur) does
-   not change θ. The partial-area position (band sum of f, linear in the surface profile,
-   unbiased but more exposed to the texture) gives the chord's offset, which decides which
-   columns form the central window, and its own angle as a cross-check.
+   the surface, a bright bead below it) the one with the largest local step wins. Once the
+   blur is known (second pass) the crossing is read again against the column's own pile
+   level, sampled just below the edge (:func:`_local_pile_level`): the bead texture
+   touching the surface moves the crossing, and the pile a grain's width below carries
+   most of the same offset. Edges blurred beyond σ = 1.75 px are fitted as a whole
+   blurred step instead (:func:`_edge_fit`). The crossing sits on the fluid side of the
+   step because the fluid is clear while the pile carries bead texture, which is what
+   limits the precision; under a linear blur the iso-level is parallel to the surface, so
+   its constant offset (≈ 0.5 σ of the blur) does not change θ. The partial-area position
+   (band sum of f, linear in the surface profile, unbiased but more exposed to the
+   texture) gives the chord's offset, which decides which columns form the central
+   window, and its own angle as a cross-check.
 4. *Line.* Theil–Sen start and Huber IRLS with a 4σ redescending cut find the outliers
    (grains, a bubble, rim pixels); the line is then the ordinary least-squares line of the
    points kept, because θ is the least-squares line of the surface itself and Huber
@@ -32,6 +37,8 @@ Method (per drum, on the drum's bounding box only)
    surface roughness, so it is the scatter of the surface's own angle, not only of the
    measurement. The band is then re-centred on the line with a half-width set by the
    measured edge spread and the residuals, and steps 2–4 run once more.
+   A drum whose edge is blurred beyond 1 px must reach σθ ≤ ``MAX_SIGMA_BLURRED_DEG`` to be
+   ``ok`` (blurred grains above the surface give heavier tails than σ says).
 5. *Is it a pile?* The step must be sharp (20–80 % width of the mean edge profile below
    max(2.5 px, 3 % of the radius, 2.5 × the rim edge width: a thin wall blurred by σ spans
    1.13 σ, a pile's blurred step 1.68 σ), each side uniform in depth (no depth bin's
@@ -725,7 +732,7 @@ _LEVEL_Z = 0.5244  # Φ⁻¹(0.7)
 #: level moves by t of the contrast, per t: (1 − level)/φ(Φ⁻¹(level)).
 _CROSS_TEXTURE = (1.0 - EDGE_LEVEL) / (math.exp(-0.5 * _LEVEL_Z**2) / math.sqrt(2.0 * math.pi))
 #: Blur (σ, px) from which the edges are fitted with the whole blurred profile.
-_FIT_BLUR_PX = 2.0
+_FIT_BLUR_PX = 1.75
 
 
 def _erf(x: Floats) -> Floats:
@@ -738,7 +745,9 @@ def _erf(x: Floats) -> Floats:
     return out
 
 
-def _edge_fit(s_iso: Floats, f: Floats, pos: Floats, blur: Floats) -> tuple[Floats, Floats, Floats]:
+def _edge_fit(
+    s_iso: Floats, f: Floats, pos: Floats, blur: Floats, pile_t: Floats
+) -> tuple[Floats, Floats, Floats]:
     """Edge positions from the whole blurred step, and each column's position variance.
 
     The level crossing uses two pixels per column; a defocused edge spreads its
@@ -767,6 +776,9 @@ def _edge_fit(s_iso: Floats, f: Floats, pos: Floats, blur: Floats) -> tuple[Floa
         for it in range(3 if fit else 1):
             z = (pk - s50[:, None]) / sig
             model = 0.5 * (1.0 - _erf(z / math.sqrt(2.0)))
+            if not fit:  # the step between the fluid and the column's own pile level
+                tk = pile_t[k][:, None]
+                model = tk + (1.0 - tk) * model
             g = np.where(ok, np.exp(-0.5 * z * z) / (sig * math.sqrt(2.0 * math.pi)), 0.0)
             r = np.where(ok, fk - model, 0.0)
             den = (g * g).sum(axis=1)
@@ -778,6 +790,87 @@ def _edge_fit(s_iso: Floats, f: Floats, pos: Floats, blur: Floats) -> tuple[Floa
         if fit:
             out[k] = s50 - _LEVEL_Z * sig
     return out, var, err
+
+
+#: Depth below the edge, in σ of the blur (at least 1.5 px), where a column's own pile level
+#: is read for :func:`_local_pile_level`.
+LOCAL_PILE_DEPTH_SIGMA = 1.5
+LOCAL_PILE_DEPTH_MIN_PX = 1.5
+#: The texture's correlation at the sample's depth, estimated along the chord from the
+#: level window (a mean over rows, lowered by the noise), understates the correlation over
+#: the pixel or two to the edge: the sample is trusted fully once this estimate exceeds
+#: 1 / LOCAL_PILE_TRUST, proportionally less below (measured on the adversarial scenes:
+#: 3 px grains corrected fully, 0.8 px grains hardly at all).
+LOCAL_PILE_TRUST = 2.0
+
+
+def _local_pile_level(
+    s_iso: Floats,
+    f: Floats,
+    k_best: Ints,
+    base: Ints,
+    wb: Ints,
+    blur: Floats,
+    rho1: Floats,
+    share: Floats,
+) -> tuple[Floats, Floats]:
+    """Edge crossings re-read against each column's own pile level.
+
+    The bead texture touching the surface moves a column's crossing: a brighter pile
+    there raises the step's foot, and the EDGE_LEVEL crossing slides into the pile by
+    (1 − level)·t over the step's slope. The texture is correlated over a grain, so the
+    pile a little below the edge (``LOCAL_PILE_DEPTH_SIGMA`` σ of the blur beyond the
+    crossing, at least 1.5 px, two samples 1 px apart) carries most of the same offset t:
+    the column's crossing is taken at level + (1 − level)·t instead, the crossing of the
+    profile normalised to its own pile level. t is the sample's offset (less the step's own
+    tail there) shrunk to its best linear prediction of the texture at the edge: times the
+    texture's correlation at that depth (``rho1``, its lag-1 correlation along the chord,
+    per drum, to the power of the depth; see ``LOCAL_PILE_TRUST``), and times its
+    ``share`` of the sample's variance against the pixel noise; fine-grained texture (no
+    correlation at that depth) leaves the crossing where it is. Columns whose sample falls
+    outside the band, or with no crossing of the new level next to the old one, keep
+    their crossing.
+    Edges fitted as a whole blurred step (blur ≥ ``_FIT_BLUR_PX``), and every edge on the
+    first pass, before the blur is known (0), are left as they are. Returns the crossings
+    and each column's pile offset t used (0 where none was).
+    """
+    n, m, n_band = f.shape
+    di, ci = np.arange(n)[:, None], np.arange(m)[None, :]
+    depth = np.maximum(LOCAL_PILE_DEPTH_MIN_PX, LOCAL_PILE_DEPTH_SIGMA * blur)[:, None]
+    # Position in band samples: sample k is at base − wb + k.
+    u0 = s_iso - (base - wb[:, None]) + depth
+    samples = []
+    for extra in (0.0, 1.0):
+        u = u0 + extra
+        ok = np.isfinite(u) & (u >= 0.0) & (u <= n_band - 1.0)
+        k0 = np.clip(np.floor(np.where(ok, u, 0.0)).astype(np.intp), 0, n_band - 2)
+        w = np.where(ok, u, 0.0) - k0
+        v = (1.0 - w) * f[di, ci, k0] + w * f[di, ci, k0 + 1]
+        samples.append(np.where(ok, v, np.nan))
+    # Less the blurred step's own tail at those depths (from its 50 % point, which lies
+    # 0.524 σ beyond the crossing), so that only the pile's offset remains.
+    sig = np.maximum(blur, 0.3)[:, None]
+    tail = sum(
+        0.5 * (1.0 - _erf((depth + extra - _LEVEL_Z * sig) / (math.sqrt(2.0) * sig)))
+        for extra in (0.0, 1.0)
+    )
+    gain = np.minimum(LOCAL_PILE_TRUST * rho1[:, None] ** (depth + 0.5), 1.0) * share[:, None]
+    t = np.clip(gain * 0.5 * (samples[0] + samples[1] - tail), -0.5, 0.5)
+    level = EDGE_LEVEL + (1.0 - EDGE_LEVEL) * t
+    # Crossings of each column's own level; the one nearest the first crossing wins.
+    lv = level[:, :, None]
+    cross = (f[:, :, :-1] >= lv) & (f[:, :, 1:] < lv)
+    kk = np.arange(n_band - 1)[None, None, :]
+    dist = np.where(cross, np.abs(kk - k_best[:, :, None]), n_band)
+    k2 = np.argmin(dist, axis=2)
+    found = (dist[di, ci, k2] <= 2) & np.isfinite(level)
+    f0, f1 = f[di, ci, k2], f[di, ci, k2 + 1]
+    frac = np.where(f0 != f1, (f0 - level) / (f0 - f1), 0.5)
+    s_new = base - wb[:, None] + k2 + frac
+    use = found & np.isfinite(s_iso) & ((blur > 0.0) & (blur < _FIT_BLUR_PX))[:, None]
+    out: Floats = np.where(use, s_new, s_iso)
+    t_used: Floats = np.where(use, t, 0.0)
+    return out, t_used
 
 
 def _profiles(
@@ -864,7 +957,21 @@ def _profiles(
     frac = np.where(f0 != f1, (f0 - EDGE_LEVEL) / (f0 - f1), 0.5)
     s_iso = np.where(has, base + boffs[di, k_best] + frac, np.nan)
     blur = np.array([c.work.blur_px for c in chords])
-    s_iso, s_var, s_err = _edge_fit(s_iso, f, base[:, :, None] + boffs[:, None, :], blur)
+    # How much of a pile sample below the edge to trust as the edge's own texture: the
+    # texture's correlation at that depth (from its lag-1 correlation along the chord)
+    # times its share against the noise.
+    dev = pile_col - i_p
+    dev_ok = np.isfinite(dev)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tex = row_robust_scale(dev / delta, dev_ok & np.isfinite(delta), floor=0.0)
+        dz = np.where(dev_ok, dev - row_median(dev, dev_ok)[:, None], 0.0)
+        rho1 = (dz[:, 1:] * dz[:, :-1]).sum(axis=1) / (dz * dz).sum(axis=1)
+        noise_f = fluid_noise / np.abs(contrast)
+        share = tex**2 / (tex**2 + 0.5 * noise_f**2)
+    rho1 = np.where(np.isfinite(rho1), np.clip(rho1, 0.0, 0.99), 0.0)
+    share = np.where(np.isfinite(share), share, 0.0)
+    s_iso, pile_t = _local_pile_level(s_iso, f, k_best, base, wb, blur, rho1, share)
+    s_iso, s_var, s_err = _edge_fit(s_iso, f, base[:, :, None] + boffs[:, None, :], blur, pile_t)
     # Partial area: linear in the surface profile.
     band_ok = np.isfinite(band).sum(axis=2) == (2 * wb + 1)[:, None]
     s_area = np.where(band_ok, base - wb[:, None] - 0.5 + fz.sum(axis=2), np.nan)
@@ -908,14 +1015,10 @@ def _profiles(
     # The errors' correlation length is the texture's where the edge is: measured on the
     # pile's own level beside the band (its deviations from the fitted level line along
     # the chord), which the roughness does not touch.
-    dev = pile_col - i_p
-    dev_ok = np.isfinite(dev)
     corr = correlation_factor_rows(np.where(dev_ok, dev, 0.0), dev_ok.astype(np.float64), 24)
     # A fitted blurred step absorbs the texture beside it into its position, leaving no
     # residual: a pile-side offset t (in fluid-fraction units) moves it by t·√π·σ. So the
     # texture's spread beside the band adds (σ_t √π σ)² to every column of such a drum.
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tex = row_robust_scale(dev / delta, dev_ok & np.isfinite(delta), floor=0.0)
     # A level crossing moves by (1 − level)/φ(z)·σ·t for the same offset; within about a
     # pixel of a sharp edge the texture still shows in the column's own residuals, so only
     # the blur beyond 1 px (in quadrature) hides it.
@@ -1181,9 +1284,13 @@ def _measure_batch(
             wk.fine, wk.line = res, res.line
             if math.isfinite(res.edge_width):
                 wk.blur_px = res.edge_width / _WIDTH_PER_SIGMA
-            spread = res.edge_width if math.isfinite(res.edge_width) else 0.3 * wk.half_band
-            grow = math.ceil(1.5 * spread + 3.0 * res.rms + 0.5 * res.slope_abs + 2.0)
-            wk.half_band = min(max(grow, 3), wk.half_band)
+            if math.isfinite(res.edge_width):
+                grow = math.ceil(1.5 * res.edge_width + 3.0 * res.rms + 0.5 * res.slope_abs + 2.0)
+                wk.half_band = min(max(grow, 3), wk.half_band)
+            else:
+                # The step did not fit in the band (a blurred edge read along columns that
+                # cross it steeply is wider than the first band): read a band twice as wide.
+                wk.half_band = min(2 * wk.half_band, max(wk.half_band, math.ceil(0.3 * wk.r)))
             again.append(wk)
         live = again
     layered: list[tuple[_Work, float]] = []
