@@ -47,6 +47,7 @@ from numpy.typing import NDArray  # noqa: E402
 from labctl.clock import VirtualClock  # noqa: E402
 from labctl.estimate import (  # noqa: E402
     DrumCircle,
+    DrumEstimate,
     DrumSpec,
     DrumTracker,
     find_drums,
@@ -295,6 +296,24 @@ def accuracy_styles(seeds: int) -> None:
         )
 
 
+def scene_estimates(scene: Any) -> list[tuple[Any, DrumEstimate | None]]:
+    """Each truth drum of a test scene with the tracker's estimate of it (``None``: no drum
+    found within half a radius of it), measured from the scene's JPEG bytes."""
+    from drivers.camera import decode_image
+
+    assert scene.jpeg is not None
+    est = DrumTracker().measure(decode_image(scene.jpeg), stage_angle_deg=0.0)
+    out: list[tuple[Any, DrumEstimate | None]] = []
+    for t in scene.drums:
+        near = [
+            d
+            for d in est.drums
+            if math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy) < 0.5 * t.radius
+        ]
+        out.append((t, near[0] if near else None))
+    return out
+
+
 def accuracy_limits(seeds: int) -> None:
     """What limits the style table: the sharp and defocus styles with one thing removed.
 
@@ -308,8 +327,6 @@ def accuracy_limits(seeds: int) -> None:
     from dataclasses import replace
 
     from test_estimate_scenes import STYLES, style_frame
-
-    from drivers.camera import decode_image
 
     print(f"\nwhat limits accuracy, 3000 × 2000, {seeds} frames each")
     print(
@@ -334,19 +351,11 @@ def accuracy_limits(seeds: int) -> None:
         n_ok = n_truth = 0
         spoil = replace(STYLES[style], texture=tex, grain_px=grain, saltating=salt)
         for seed in range(seeds):
-            sc = style_frame(spoil, seed)
-            assert sc.jpeg is not None
-            est = DrumTracker().measure(decode_image(sc.jpeg), stage_angle_deg=0.0)
-            for t in sc.drums:
-                near = [
-                    d
-                    for d in est.drums
-                    if math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy) < 0.5 * t.radius
-                ]
+            for t, d in scene_estimates(style_frame(spoil, seed)):
                 n_truth += 1
-                if near and near[0].theta_deg is not None:
-                    errs.append(near[0].theta_deg - t.theta_deg)
-                    n_ok += near[0].quality == "ok"
+                if d is not None and d.theta_deg is not None:
+                    errs.append(d.theta_deg - t.theta_deg)
+                    n_ok += d.quality == "ok"
         rms, _, mx, _ = _stats(errs)
         print(
             f"  {style:<8} {tex:9.0f} {grain:8.1f} {salt:9d} {n_ok:>3}/{n_truth:<3} "
@@ -392,24 +401,15 @@ def focus_sweep(seeds: int) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_estimate_scenes import STYLES, style_frame
 
-    from drivers.camera import decode_image
-
     print(f"\nfocus drift, sharp style, 3000 × 2000, {seeds} frames each")
     print(f"  {'blur px':>7} {'ok':>7} {'RMS °':>7} {'max °':>6} {'> 0.3°':>6}")
     for blur in (0.6, 0.8, 1.0, 1.2, 1.5, 1.7, 2.0, 2.5):
         errs: list[float] = []
         n_truth = 0
         for seed in range(seeds):
-            sc = style_frame(STYLES["sharp"], seed, blur_px=blur)
-            assert sc.jpeg is not None
-            est = DrumTracker().measure(decode_image(sc.jpeg), stage_angle_deg=0.0)
-            for t in sc.drums:
+            for t, d in scene_estimates(style_frame(STYLES["sharp"], seed, blur_px=blur)):
                 n_truth += 1
-                d = min(
-                    est.drums,
-                    key=lambda d: math.hypot(d.center_px[0] - t.cx, d.center_px[1] - t.cy),
-                )
-                if d.quality == "ok" and d.theta_deg is not None:
+                if d is not None and d.quality == "ok" and d.theta_deg is not None:
                     errs.append(d.theta_deg - t.theta_deg)
         rms, _, mx, n = _stats(errs)
         wrong = sum(abs(e) > 0.3 for e in errs)
