@@ -16,7 +16,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def imports_of(path: Path) -> set[str]:
+def imports_of(path: Path, *, with_names: bool = False) -> set[str]:
+    """Every module ``path`` imports (absolute imports); ``with_names``: ``from a.b import c``
+    also counted as ``a.b.c`` (``c`` may be a module of package ``a.b``)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     out: set[str] = set()
     for node in ast.walk(tree):
@@ -24,6 +26,8 @@ def imports_of(path: Path) -> set[str]:
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             out.add(node.module)
+            if with_names:
+                out.update(f"{node.module}.{a.name}" for a in node.names)
     return out
 
 
@@ -67,20 +71,6 @@ def test_the_clock_is_a_leaf() -> None:
     assert not {m for m in mods if m.split(".")[0] in ("labctl", "drivers", "simulators")}
 
 
-def _imported_names(path: Path) -> set[str]:
-    """Every module ``path`` imports, with ``from a.b import c`` also counted as ``a.b.c``
-    (``c`` may be a module of package ``a.b``)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
-    out: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
-            out.update(f"{node.module}.{a.name}" for a in node.names)
-    return out
-
-
 def _package_of(path: Path) -> str:
     return ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])
 
@@ -93,7 +83,7 @@ def test_private_modules_are_imported_only_inside_their_package() -> None:
         for path in sorted((ROOT / top).rglob("*.py")):
             here = _package_of(path)
             bad = []
-            for name in _imported_names(path):
+            for name in imports_of(path, with_names=True):
                 parts = name.split(".")
                 for i, part in enumerate(parts):
                     if part.startswith("_") and not part.startswith("__"):
