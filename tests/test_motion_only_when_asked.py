@@ -37,11 +37,13 @@ def mnemonics(lines: list[str]) -> list[str]:
     return [line.split()[0] for line in lines]
 
 
-def bench_lab(tmp_path: Path, port: str) -> Path:
-    lab = tmp_path / "lab.toml"
+def bench_lab(tmp_path: Path, port: str, *, camera_serial: str | None = None) -> Path:
+    """A lab file for a C-867 on ``port`` and a gphoto2 camera (by serial when given)."""
+    lab = tmp_path / "bench.toml"
+    serial = f'serial = "{camera_serial}"\n' if camera_serial is not None else ""
     lab.write_text(
         f'[lab]\nname = "bench"\n[stage]\nbackend = "c867"\nport = "{port}"\n'
-        'reply_timeout_s = 1.0\n[camera]\nbackend = "gphoto2"\n'
+        f'reply_timeout_s = 1.0\n[camera]\nbackend = "gphoto2"\n{serial}'
     )
     return lab
 

@@ -21,11 +21,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from test_motion_only_when_asked import bench_lab
 
 from labctl import ownership
 from labctl.cli import main
 from labctl.clock import WallClock
 from simulators.c867 import C867Config, C867Emulator
+
+#: The camera serial of the bench lab file.
+SERIAL = "3012345"
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL = str(ROOT / "protocols" / "silica-4.40um.toml")
@@ -43,15 +47,6 @@ def emulator() -> Iterator[C867Emulator]:
     with C867Emulator(WallClock(), config=C867Config(reference_duration_s=0.2)) as em:
         em.start_pty()
         yield em
-
-
-def bench_lab(tmp_path: Path, port: str) -> Path:
-    lab = tmp_path / "bench.toml"
-    lab.write_text(
-        f'[lab]\nname = "bench"\n[stage]\nbackend = "c867"\nport = "{port}"\n'
-        'reply_timeout_s = 1.0\n[camera]\nbackend = "gphoto2"\nserial = "3012345"\n'
-    )
-    return lab
 
 
 def labctl(*args: str) -> list[str]:
@@ -110,10 +105,10 @@ def test_the_device_node_is_locked_too(tmp_path: Path) -> None:
 def test_lab_devices_are_named_by_port_and_serial(tmp_path: Path) -> None:
     from labctl.lab import load_lab
 
-    lab = load_lab(str(bench_lab(tmp_path, "/dev/ttyUSB7"))).lab
+    lab = load_lab(str(bench_lab(tmp_path, "/dev/ttyUSB7", camera_serial=SERIAL))).lab
     stage, camera = ownership.lab_devices(lab)
     assert stage is not None and stage.key == "stage-dev-ttyusb7"
-    assert camera is not None and camera.key == "camera-3012345"
+    assert camera is not None and camera.key == f"camera-{SERIAL}"
     assert ownership.lab_devices(load_lab("sim").lab) == [None, None]
     assert ownership.lab_devices(load_lab("sim-c867").lab) == [None, None]
 
@@ -123,7 +118,7 @@ def test_run_and_camera_are_refused_while_another_process_owns_them(
 ) -> None:
     from labctl.lab import load_lab
 
-    lab_path = bench_lab(tmp_path, emulator.slave_path)
+    lab_path = bench_lab(tmp_path, emulator.slave_path, camera_serial=SERIAL)
     stage, camera = ownership.lab_devices(load_lab(str(lab_path)).lab)
     assert stage is not None and camera is not None
     with ownership.claim(stage, "labctl stage move 900 --speed 30"):
@@ -145,7 +140,7 @@ def test_run_and_camera_are_refused_while_another_process_owns_them(
 def test_second_process_is_refused_and_stage_stop_halts_the_owner(
     tmp_path: Path, emulator: C867Emulator, lock_dir: Path
 ) -> None:
-    lab = str(bench_lab(tmp_path, emulator.slave_path))
+    lab = str(bench_lab(tmp_path, emulator.slave_path, camera_serial=SERIAL))
     env = env_with(lock_dir)
     owner = subprocess.Popen(
         labctl("stage", "move", "900", "--speed", "30", "--lab", lab),
@@ -210,7 +205,7 @@ def test_stage_stop_reports_an_owner_that_does_not_answer(
 ) -> None:
     from labctl.lab import load_lab
 
-    lab = str(bench_lab(tmp_path, emulator.slave_path))
+    lab = str(bench_lab(tmp_path, emulator.slave_path, camera_serial=SERIAL))
     device = ownership.stage_device(load_lab(lab).lab.stage)
     assert device is not None
     monkeypatch.setattr(ownership, "STOP_WAIT_S", 0.5)
