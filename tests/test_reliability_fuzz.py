@@ -186,7 +186,9 @@ def cli(*argv: str) -> tuple[int, list[str]]:
 
 
 def assert_validated(path: Path, code: int, lines: list[str]) -> None:
-    """Exit 0 with one "valid" line, or exit 1 with ``FILE: [field: ]reason`` lines."""
+    """Exit 0 with one "valid" line (then only the design's ``FILE: warning: field: …``
+    lines, e.g. a θ_start at or below θ_c), or exit 1 with ``FILE: [field: ]reason``
+    lines."""
     assert code in (0, 1), (code, lines)
     assert lines, "nothing was said"
     assert not any("Traceback" in line for line in lines)
@@ -195,7 +197,8 @@ def assert_validated(path: Path, code: int, lines: list[str]) -> None:
         assert line.startswith(prefix), (line, lines)
         assert line[len(prefix) :].strip(), line
     if code == 0:
-        assert len(lines) == 1 and "valid" in lines[0]
+        assert lines[0].startswith(f"{prefix}valid"), lines
+        assert all(line.startswith(f"{prefix}warning: ") for line in lines[1:]), lines
 
 
 def check_text(tmp_path: Path, name: str, data: bytes) -> None:
